@@ -22,8 +22,9 @@ What is measured
 ``sil``       the lock-step simulator: simulated seconds per wall second (``rtf``) and
               microseconds per tick of ``World(scenario, seed).run()`` for the paper's
               case 1 (3 robots, N = 10 000, 1 ms step) and 10, 30, 100 robots at N = 1 000,
-              and the same for ``sim_backend.batch_world.BatchWorld`` when it is importable
-              (labelled ``batch_world``). Construction is timed apart (``build_s``) and a
+              and the same for ``sim_backend.batch_world.BatchWorld`` when it is importable,
+              on one thread (``batch_world_1core``: the "one core" of the targets) and on
+              every core (``batch_world``). Construction is timed apart (``build_s``) and a
               short run of the same team warms every cache first.
 
 Every timing is taken after a warm-up (numba's compiled kernels loaded, caches filled);
@@ -46,7 +47,7 @@ JSON document
 ``baseline_us_p50``, ``baseline_us_p99`` µs; ``baseline_pf_us_p50`` the project's update
                                          measured alongside it
 ``speedup_vs_baseline``                  baseline median / project median, same process
-``sil_rtf``                              {backend: {robot count: simulated s per wall s}}
+``sil_rtf``                              {variant: {robot count: simulated s per wall s}}
 ``sil_us_per_tick``                      {backend: {robot count: µs}}
 ``sil_cases``                            one record per SIL measurement (backend, robots,
                                          particles, dt, sim_s, steps, wall_s, build_s, rtf,
@@ -338,17 +339,21 @@ def _measure_sil(spec: dict) -> dict:
     if cls is None:
         return {"missing": True}
     robots, n, dt = spec["robots"], spec["particles"], spec["dt"]
+    kw = {} if spec.get("threads") is None else {"threads": spec["threads"]}
     if spec["warmup_steps"] > 0:  # the same team for a few ticks: kernels loaded, caches warm
-        cls(bench_scenario(robots, n, spec["warmup_steps"] * dt, dt), spec["seed"] + 1).run()
+        cls(bench_scenario(robots, n, spec["warmup_steps"] * dt, dt), spec["seed"] + 1, **kw).run()
     sc = bench_scenario(robots, n, spec["duration"], dt)
     t0 = time.perf_counter()
-    world = cls(sc, spec["seed"])
+    world = cls(sc, spec["seed"], **kw)
     t1 = time.perf_counter()
     world.run()
     t2 = time.perf_counter()
+    threads = getattr(world, "threads", 1)
+    if hasattr(world, "close"):
+        world.close()
     wall = t2 - t1
     steps = sc.steps
-    return {"backend": spec["backend"], "robots": robots, "particles": n, "dt": dt,
+    return {"backend": spec["backend"], "threads": threads, "robots": robots, "particles": n, "dt": dt,
             "sim_s": steps * dt, "steps": steps, "wall_s": wall, "build_s": t1 - t0,
             "rtf": steps * dt / wall, "us_per_tick": wall / steps * 1e6,
             "us_per_robot_tick": wall / steps / robots * 1e6}
@@ -538,18 +543,26 @@ def run_benchmarks(quick: bool = False, progress: Callable[[str], None] | None =
     doc["speedup_vs_baseline"] = r["speedup"]
     doc["sil_rtf"], doc["sil_us_per_tick"], doc["sil_cases"] = {}, {}, []
     doc["sil_backends_missing"] = []
+    variants = []  # (key, backend, threads): the batch world on one core and on all of them
     for backend in plan.backends:
+        if backend == "batch_world":
+            variants.append(("batch_world_1core", backend, 1))
+        variants.append((backend, backend, None))
+    for key, backend, threads in variants:
+        if backend in doc["sil_backends_missing"]:
+            continue
         for case in plan.sil:
-            name = f"sil_{backend}_{case.robots}x{case.particles}"
-            r = run(name, {"kind": "sil", "backend": backend, "robots": case.robots,
+            name = f"sil_{key}_{case.robots}x{case.particles}"
+            r = run(name, {"kind": "sil", "backend": backend, "threads": threads, "robots": case.robots,
                            "particles": case.particles, "duration": case.duration, "dt": plan.dt,
                            "seed": plan.seed, "warmup_steps": plan.sil_warmup_steps})
             if r.get("missing"):
                 doc["sil_backends_missing"].append(backend)
                 break
+            r["key"] = key
             doc["sil_cases"].append(r)
-            doc["sil_rtf"].setdefault(backend, {})[str(case.robots)] = r["rtf"]
-            doc["sil_us_per_tick"].setdefault(backend, {})[str(case.robots)] = r["us_per_tick"]
+            doc["sil_rtf"].setdefault(key, {})[str(case.robots)] = r["rtf"]
+            doc["sil_us_per_tick"].setdefault(key, {})[str(case.robots)] = r["us_per_tick"]
     doc["wall_s"] = time.perf_counter() - t_start
     if plot_dir is not None:
         doc["plots"] = [str(p) for p in plot_bench(doc, plot_dir)]
@@ -597,13 +610,18 @@ def format_bench(doc: dict) -> str:
     return "\n".join(lines)
 
 
+def _label(case: dict) -> str:
+    """The SIL variant of a case: its backend, ``batch_world_1core`` for one thread."""
+    return case.get("key", case["backend"])
+
+
 def format_sil_table(cases: list[dict]) -> str:
     """How the SIL's cost per tick grows with robots x particles."""
-    head = (f"{'SIL backend':<14}{'robots':>7}{'N':>8}{'robots*N':>10}{'us/tick':>11}"
+    head = (f"{'SIL backend':<18}{'robots':>7}{'N':>8}{'robots*N':>10}{'us/tick':>11}"
             f"{'us/robot':>10}{'sim s/wall s':>14}{'RSS MiB':>9}")
     lines = [head]
-    for c in sorted(cases, key=lambda c: (c["backend"], c["robots"] * c["particles"], c["robots"])):
-        lines.append(f"{c['backend']:<14}{c['robots']:>7}{c['particles']:>8}{c['robots'] * c['particles']:>10}"
+    for c in sorted(cases, key=lambda c: (_label(c), c["robots"] * c["particles"], c["robots"])):
+        lines.append(f"{_label(c):<18}{c['robots']:>7}{c['particles']:>8}{c['robots'] * c['particles']:>10}"
                      f"{c['us_per_tick']:>11.0f}{c['us_per_robot_tick']:>10.0f}{c['rtf']:>14.3f}"
                      f"{c.get('peak_rss_mb', math.nan):>9.1f}")
     return "\n".join(lines)
@@ -623,8 +641,8 @@ def plot_bench(doc: dict, out_dir: str | Path) -> list[Path]:
 
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4.5), constrained_layout=True)
     markers = "osD^v"
-    for b, backend in enumerate(dict.fromkeys(c["backend"] for c in doc["sil_cases"])):
-        mine = [c for c in doc["sil_cases"] if c["backend"] == backend]
+    for b, backend in enumerate(dict.fromkeys(_label(c) for c in doc["sil_cases"])):
+        mine = [c for c in doc["sil_cases"] if _label(c) == backend]
         # one line per particle count: the cost as the team grows
         for n in sorted({c["particles"] for c in mine}):
             cs = sorted((c for c in mine if c["particles"] == n), key=lambda c: c["robots"])

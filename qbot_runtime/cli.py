@@ -165,7 +165,7 @@ def _simulate(sc: Scenario, seeds: list[int], jobs: int, quiet: bool, log_root: 
         return results
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
-    with ProcessPoolExecutor(max_workers=jobs) as pool:
+    with ProcessPoolExecutor(max_workers=jobs, initializer=_one_thread_per_job) as pool:
         futures = {pool.submit(_run_one, (sc, seed, _log_dir(log_root, seed))): seed for seed in seeds}
         by_seed = {}
         with tqdm(total=len(seeds), desc=f"{sc.name} ({jobs} jobs)", unit="run", disable=quiet) as bar:
@@ -173,6 +173,15 @@ def _simulate(sc: Scenario, seeds: list[int], jobs: int, quiet: bool, log_root: 
                 by_seed[futures[fut]] = fut.result()
                 bar.update(1)
     return [by_seed[s] for s in seeds]
+
+
+def _one_thread_per_job() -> None:
+    """Pool initializer: one thread per job process (the batch world would use every core)."""
+    try:
+        from sim_backend.batch_world import set_default_threads
+    except ImportError:  # pragma: no cover - the simulator is not installed
+        return
+    set_default_threads(1)
 
 
 def _log_dir(root: Path | None, seed: int) -> Path | None:

@@ -28,9 +28,12 @@ import math
 import numpy as np
 
 from .config import ArenaSection, ParticleFilterSection
-from .pf_kernels import gather, jitter, update_in_place
+from .pf_kernels import HAVE_NUMBA, gather, jitter, update_in_place
 from .resampling import RESAMPLERS
 from .signal_model import SignalModel, draw_noise
+
+if HAVE_NUMBA:
+    from .vmath import generator_addresses
 
 
 class ParticleFilter:
@@ -57,7 +60,9 @@ class ParticleFilter:
         self.model = model
         self.rng = rng
         self.R = cfg.noise_variance
-        self.use_numba = use_numba
+        self.use_numba = use_numba and HAVE_NUMBA
+        # the compiled kernel draws (11)'s uniform noise straight from this generator
+        self._draw = generator_addresses(rng) if self.use_numba else None
         self._resample = RESAMPLERS[cfg.resampler]
         self._rough = cfg.roughening / math.sqrt(self.n)
         # particles stored as two contiguous rows (x, y) for the kernels; .particles is (N, 2)
@@ -93,12 +98,21 @@ class ParticleFilter:
             self.skipped += 1
             return False
         m = self.model
-        # the rand term of (11), drawn into a preallocated buffer
-        noise = draw_noise(self.rng, self.cfg.predict_noise, self.R, out=self._noise)
-        # (11), (12) accumulated in log space, and the sums of (13)-(14): two fused passes
-        sums = update_in_place(self._p[0], self._p[1], float(x_robot[0]), float(x_robot[1]), noise,
+        # the rand term of (11): sqrt(R) u with u drawn into a preallocated buffer (uniform:
+        # by the compiled kernel itself, the same draws as self.rng.random(out=...))
+        kind = self.cfg.predict_noise
+        draw = None
+        if kind == "uniform" and self._draw is not None:
+            draw = self._draw
+        elif kind == "none":
+            self._noise.fill(0.0)
+        else:
+            draw_noise(self.rng, kind, 1.0, out=self._noise)
+        scale = 0.0 if kind == "none" else math.sqrt(self.R)
+        # (11), (12) accumulated in log space, and the sums of (13)-(14): fused passes
+        sums = update_in_place(self._p[0], self._p[1], float(x_robot[0]), float(x_robot[1]), self._noise,
                                float(reading), m.offset, m._half_slope, m._min_d2, self.R,
-                               self.log_w, self.weights, self._tmp, self.use_numba)
+                               self.log_w, self.weights, self._tmp, self.use_numba, scale, draw)
         if sums is None or not (sums[0] > 0.0 and math.isfinite(sums[0])):
             self._reinitialise()
             return True

@@ -36,52 +36,100 @@ except ImportError:  # pragma: no cover
         return f
 
 
-# The transcendental functions (log, exp) run as numpy's SIMD ufuncs: numba compiles
-# math.log / math.exp to scalar libm calls, about five times slower per element on these
-# machines (measured: 47 us against 9 us for 10 000 logs). Everything around them is fused
-# into compiled loops, so one update makes 4 compiled passes plus 2 ufunc passes.
+# The fused form: the noise draws, then two compiled loops over the particles with the
+# vectorisable log and exp of .vmath (numba's math.log / math.exp are scalar libm calls that
+# also keep the loop around them scalar), so nothing else passes over the data. The same
+# inlined code weighs one robot's filter (ParticleFilter) and every row of the batch world
+# (sim_backend.batch_kernels), compiled with the same flags, so both give the same bits.
+# ``contract`` lets LLVM fuse a * b + c into one FMA (x86-64 since 2013, every ARMv8).
+_FUSED = dict(cache=True, nogil=True, error_model="numpy", fastmath={"contract"})
 
+if HAVE_NUMBA:
+    from .vmath import exp_weight, next_double, vlog
 
-@_jit
-def _squared_distance(px, py, x, y, min_d2, out):
-    for m in range(px.shape[0]):
-        dx = px[m] - x
-        dy = py[m] - y
-        d2 = dx * dx + dy * dy
-        out[m] = d2 if d2 > min_d2 else min_d2
+    @numba.njit(inline="always")
+    def draw_uniform(fn, state, out):
+        """out[m] = the bit generator's next double on [0, 1) (``Generator.random``'s draws)."""
+        for m in range(out.shape[0]):
+            out[m] = next_double(fn, state)
 
+    @numba.njit(inline="always")
+    def weigh_row(px, py, x, y, noise, scale, reading, offset, half_slope, min_d2, inv2r, log_w, weights):
+        """(11), (12) in log space and the sums of (13), (14) for one filter, in place.
 
-@_jit
-def _accumulate(log_d2, noise, reading, offset, half_slope, inv2r, log_w):
-    peak = -math.inf
-    for m in range(log_w.shape[0]):
-        r = reading - (offset - half_slope * log_d2[m] + noise[m])
-        v = log_w[m] - r * r * inv2r
-        log_w[m] = v
-        if v > peak:
-            peak = v
-    return peak
+        Returns (peak, S, Q, Ex, Ey): the peak of the accumulated log-weights (non-finite:
+        degenerate, nothing else is computed), and with ``log_w`` shifted to a maximum of 0
+        and ``weights`` = exp(log_w), the sums of w, w^2, w x and w y (four interleaved
+        partial sums each, added in a fixed order).
+        """
+        N = log_w.shape[0]
+        for m in range(N):  # squared distance, (11), (12): one vectorised loop
+            dx = px[m] - x
+            dy = py[m] - y
+            d2 = dx * dx + dy * dy
+            d2 = d2 if d2 > min_d2 else min_d2
+            r = reading - (offset - half_slope * vlog(d2) + noise[m] * scale)
+            log_w[m] = log_w[m] - r * r * inv2r
+        full = N - N % 4
+        p0 = p1 = p2 = p3 = -math.inf  # the peak in four lanes; a NaN sticks
+        for m in range(0, full, 4):
+            v = log_w[m]
+            p0 = v if (v > p0 or v != v) else p0
+            v = log_w[m + 1]
+            p1 = v if (v > p1 or v != v) else p1
+            v = log_w[m + 2]
+            p2 = v if (v > p2 or v != v) else p2
+            v = log_w[m + 3]
+            p3 = v if (v > p3 or v != v) else p3
+        for m in range(full, N):
+            v = log_w[m]
+            p0 = v if (v > p0 or v != v) else p0
+        peak = p0
+        for v in (p1, p2, p3):
+            peak = v if (v > peak or v != v) else peak
+        if not math.isfinite(peak):
+            return peak, 0.0, 0.0, 0.0, 0.0
+        for m in range(N):  # shift, exp: one vectorised loop
+            v = log_w[m] - peak
+            log_w[m] = v
+            weights[m] = exp_weight(v)
+        s0 = s1 = s2 = s3 = q0 = q1 = q2 = q3 = 0.0
+        x0 = x1 = x2 = x3 = y0 = y1 = y2 = y3 = 0.0
+        for m in range(0, full, 4):
+            w0 = weights[m]
+            w1 = weights[m + 1]
+            w2 = weights[m + 2]
+            w3 = weights[m + 3]
+            s0 += w0
+            s1 += w1
+            s2 += w2
+            s3 += w3
+            q0 += w0 * w0
+            q1 += w1 * w1
+            q2 += w2 * w2
+            q3 += w3 * w3
+            x0 += w0 * px[m]
+            x1 += w1 * px[m + 1]
+            x2 += w2 * px[m + 2]
+            x3 += w3 * px[m + 3]
+            y0 += w0 * py[m]
+            y1 += w1 * py[m + 1]
+            y2 += w2 * py[m + 2]
+            y3 += w3 * py[m + 3]
+        for m in range(full, N):
+            w0 = weights[m]
+            s0 += w0
+            q0 += w0 * w0
+            x0 += w0 * px[m]
+            y0 += w0 * py[m]
+        return peak, (s0 + s1) + (s2 + s3), (q0 + q1) + (q2 + q3), (x0 + x1) + (x2 + x3), (y0 + y1) + (y2 + y3)
 
-
-@_jit
-def _shift(log_w, peak):
-    for m in range(log_w.shape[0]):
-        log_w[m] -= peak
-
-
-@_jit
-def _moments(weights, px, py):
-    s = 0.0
-    q = 0.0
-    ex = 0.0
-    ey = 0.0
-    for m in range(weights.shape[0]):
-        w = weights[m]
-        s += w
-        q += w * w
-        ex += w * px[m]
-        ey += w * py[m]
-    return s, q, ex, ey
+    @numba.njit(**_FUSED)
+    def _update_row(px, py, x, y, noise, draw, fn, state, scale, reading, offset, half_slope, min_d2,
+                    inv2r, log_w, weights):
+        if draw:
+            draw_uniform(fn, state, noise)
+        return weigh_row(px, py, x, y, noise, scale, reading, offset, half_slope, min_d2, inv2r, log_w, weights)
 
 
 @_jit
@@ -151,23 +199,27 @@ def _numpy_pass1(px, py, x, y, noise, reading, offset, half_slope, min_d2, inv2r
 
 
 def update_in_place(px, py, x, y, noise, reading, offset, half_slope, min_d2, R, log_w, weights, tmp,
-                    use_numba: bool = True):
-    """One weighting step in place; returns ``(S, Q, Ex, Ey)`` of pass 2, or None if degenerate.
+                    use_numba: bool = True, scale: float = 1.0, draw=None):
+    """One weighting step in place; returns ``(S, Q, Ex, Ey)`` of the sums, or None if degenerate.
 
+    The rand term of (11) is ``scale * noise``. With ``draw = (fn, state)`` (the addresses
+    of :func:`qbot_runtime.vmath.generator_addresses`) the compiled form first fills
+    ``noise`` with the generator's uniform draws, as ``Generator.random(out=noise)`` would.
     ``log_w`` is shifted so its maximum is 0; ``weights`` holds exp(log_w) unnormalised;
     ``tmp`` is a (2, N) scratch buffer used by the numpy form.
     """
     inv2r = 0.5 / R
     if use_numba and HAVE_NUMBA:
-        d2 = tmp[0]
-        _squared_distance(px, py, x, y, min_d2, d2)
-        np.log(d2, out=d2)
-        peak = _accumulate(d2, noise, reading, offset, half_slope, inv2r, log_w)
+        fn, state = draw if draw is not None else (0, 0)
+        peak, s, q, ex, ey = _update_row(px, py, x, y, noise, draw is not None, fn, state, scale, reading,
+                                         offset, half_slope, min_d2, inv2r, log_w, weights)
         if not math.isfinite(peak):
             return None
-        _shift(log_w, peak)
-        np.exp(log_w, out=weights)
-        return _moments(weights, px, py)
+        return s, q, ex, ey
+    if draw is not None:
+        raise ValueError("draw= needs the compiled form")
+    if scale != 1.0:
+        noise = noise * scale
     peak = _numpy_pass1(px, py, x, y, noise, reading, offset, half_slope, min_d2, inv2r, log_w, tmp)
     if not math.isfinite(peak):
         return None

@@ -267,7 +267,10 @@ def _local_pool(tasks: list[_Task], jobs: int) -> Iterator[tuple[_Task, dict]]:
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
-    pool = ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn"))
+    from .cli import _one_thread_per_job
+
+    pool = ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn"),
+                               initializer=_one_thread_per_job)
     finished = False
     try:
         futures = {pool.submit(_run_task, t.scenario, t.seed): t for t in tasks}

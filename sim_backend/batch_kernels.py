@@ -36,6 +36,10 @@ import math
 import numba
 import numpy as np
 
+from qbot_runtime import pf_kernels as PK
+
+from .row_threads import row_done, serve_claim, wait_done, work_claim
+
 _jit = numba.njit(cache=True, fastmath=False, nogil=True)
 
 # -- parameter vector layout (scalar parameters of ``relate`` and ``act``) -----------------------
@@ -83,107 +87,77 @@ def sensor_d2(hand, sx, sy, min_d2, out):
         out[i] = d2 if d2 >= min_d2 else min_d2
 
 
-# -- particle filter (11)-(14), the same passes as qbot_runtime.pf_kernels, per row ---------------
+# -- particle filter (11)-(14): qbot_runtime.pf_kernels' fused row, every robot at once ---------
 @_jit
-def pf_distances(P, hand, log_d2_sensor, sensor_noise, offset, half_slope, min_d2,
-                 readings, active, out):
-    """The readings o_r = f + sqrt(R) rand (``sensor_noise`` already scaled) and which robots
-    update (finite reading and hand); then d2[i, m] = max(||p_m - x_i||^2, d_min^2)."""
-    n, N = out.shape
-    for i in range(n):
+def pf_readings(hand, log_d2_sensor, sensor_noise, offset, half_slope, readings, active):
+    """The readings o_r = f + sqrt(R) rand (``sensor_noise`` already scaled), and which robots
+    update: a finite reading taken at a finite hand."""
+    for i in range(hand.shape[0]):
         reading = (offset - half_slope * log_d2_sensor[i]) + sensor_noise[i]
         readings[i] = reading
-        x = hand[i, 0]
-        y = hand[i, 1]
-        ok = math.isfinite(reading) and math.isfinite(x) and math.isfinite(y)
-        active[i] = ok
-        if not ok:
-            continue
-        px = P[i, 0]
-        py = P[i, 1]
-        o = out[i]
-        for m in range(N):
-            dx = px[m] - x
-            dy = py[m] - y
-            d2 = dx * dx + dy * dy
-            o[m] = d2 if d2 > min_d2 else min_d2
+        active[i] = math.isfinite(reading) and math.isfinite(hand[i, 0]) and math.isfinite(hand[i, 1])
 
 
-@_jit
-def pf_accumulate(log_d2, noise, scale, readings, active, offset, half_slope, inv2r, log_w):
-    """(11), (12) in log space: lw += -(o_r - o_m)^2 / 2R with o_m = f(p_m) + scale rand.
+@numba.njit(**PK._FUSED)
+def pf_work(ctrl, P, hand, noise, draw, fns, states, scale, readings, active, offset, half_slope, min_d2,
+            inv2r, log_w, weights, ess_min, sums, estimate, code):
+    """(11)-(14) for every active robot: the caller's side of :class:`.row_threads.RowThreads`.
 
-    A pure element-wise pass (it vectorises); the peak is taken afterwards by numpy's max,
-    which agrees with pf_kernels' running maximum on every finite row and, like it, yields a
-    non-finite peak otherwise (the filter then starts again).
+    Row i is :func:`qbot_runtime.pf_kernels.weigh_row` of robot i's filter (with ``draw``,
+    its noise row first drawn from its own generator, ``fns[i]``, ``states[i]``): the same
+    bits as RobotCore's filter, whichever thread computes it. Then per robot ``code``:
+    0 = estimate (14) in expectation, Ex/S, Ey/S, written to ``estimate``; 1 = ESS = S^2/Q
+    fell below ``ess_min``: resample; 2 = degenerate weights: start again; -1 = no update.
+    ``sums[i]`` = (S, Q, Ex, Ey).
     """
-    n, N = log_w.shape
-    for i in range(n):
-        if not active[i]:
-            continue
-        reading = readings[i]
-        ld = log_d2[i]
-        nz = noise[i]
-        lw = log_w[i]
-        for m in range(N):
-            r = reading - (offset - half_slope * ld[m] + nz[m] * scale)
-            lw[m] = lw[m] - r * r * inv2r
+    n = log_w.shape[0]
+    i = work_claim(ctrl, n)
+    while i >= 0:
+        _pf_row(i, P, hand, noise, draw, fns, states, scale, readings, active, offset, half_slope,
+                min_d2, inv2r, log_w, weights, ess_min, sums, estimate, code)
+        row_done(ctrl)
+        i = work_claim(ctrl, n)
+    wait_done(ctrl, n)
 
 
-@_jit
-def pf_shift(log_w, peaks, active):
-    """lw -= peak on the active rows with a finite peak."""
-    n, N = log_w.shape
-    for i in range(n):
-        p = peaks[i]
-        if not active[i] or not math.isfinite(p):
-            continue
-        lw = log_w[i]
-        for m in range(N):
-            lw[m] -= p
+@numba.njit(**PK._FUSED)
+def pf_serve(ctrl, P, hand, noise, draw, fns, states, scale, readings, active, offset, half_slope, min_d2,
+             inv2r, log_w, weights, ess_min, sums, estimate, code):
+    """The helper threads' side of :func:`pf_work`: rows of every posted tick until idle."""
+    n = log_w.shape[0]
+    i = serve_claim(ctrl, n)
+    while i >= 0:
+        _pf_row(i, P, hand, noise, draw, fns, states, scale, readings, active, offset, half_slope,
+                min_d2, inv2r, log_w, weights, ess_min, sums, estimate, code)
+        row_done(ctrl)
+        i = serve_claim(ctrl, n)
 
 
-@_jit
-def pf_moments(weights, P, active, peaks, ess_min, sums, estimate, code):
-    """Sums (S, Q, Ex, Ey) of w, w^2, w x, w y (sequential, as pf_kernels), then per robot:
-
-    ``code`` 0 = estimate (14) in expectation, Ex/S, Ey/S, written to ``estimate``;
-    1 = ESS = S^2/Q fell below ``ess_min``: resample; 2 = degenerate weights: start again;
-    -1 = no update (no reading).
-    """
-    n, N = weights.shape
-    for i in range(n):
-        if not active[i]:
-            code[i] = -1
-            continue
-        if not math.isfinite(peaks[i]):
-            code[i] = 2
-            continue
-        w_ = weights[i]
-        px = P[i, 0]
-        py = P[i, 1]
-        s = 0.0
-        q = 0.0
-        ex = 0.0
-        ey = 0.0
-        for m in range(N):
-            w = w_[m]
-            s += w
-            q += w * w
-            ex += w * px[m]
-            ey += w * py[m]
-        sums[i, 0] = s
-        sums[i, 1] = q
-        sums[i, 2] = ex
-        sums[i, 3] = ey
-        if not (s > 0.0 and math.isfinite(s)):
-            code[i] = 2
-        elif s * s / q < ess_min:
-            code[i] = 1
-        else:
-            code[i] = 0
-            estimate[i, 0] = ex / s
-            estimate[i, 1] = ey / s
+@numba.njit(inline="always")
+def _pf_row(i, P, hand, noise, draw, fns, states, scale, readings, active, offset, half_slope, min_d2,
+            inv2r, log_w, weights, ess_min, sums, estimate, code):
+    if not active[i]:
+        code[i] = -1
+        return
+    if draw:
+        PK.draw_uniform(fns[i], states[i], noise[i])
+    peak, s, q, ex, ey = PK.weigh_row(P[i, 0], P[i, 1], hand[i, 0], hand[i, 1], noise[i], scale,
+                                      readings[i], offset, half_slope, min_d2, inv2r, log_w[i], weights[i])
+    if not math.isfinite(peak):
+        code[i] = 2
+        return
+    sums[i, 0] = s
+    sums[i, 1] = q
+    sums[i, 2] = ex
+    sums[i, 3] = ey
+    if not (s > 0.0 and math.isfinite(s)):
+        code[i] = 2
+    elif s * s / q < ess_min:
+        code[i] = 1
+    else:
+        code[i] = 0
+        estimate[i, 0] = ex / s
+        estimate[i, 1] = ey / s
 
 
 # -- neighbour table ------------------------------------------------------------------------------

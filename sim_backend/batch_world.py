@@ -74,15 +74,33 @@ from qbot_runtime.config import Scenario
 from qbot_runtime.errors import ConfigError
 from qbot_runtime.event_trigger import communication_frequency
 from qbot_runtime.graph import leader_matrix, spectral_norm
+from qbot_runtime.pf_kernels import gather, jitter
 from qbot_runtime.resampling import RESAMPLERS
 from qbot_runtime.signal_model import SignalModel
+from qbot_runtime.vmath import generator_addresses
 
 from . import batch_kernels as K
+from .row_threads import RowThreads
+from .row_threads import available_cores as n_cores
 from .dynamics import QbotBody
 from .world import RunResult
 
 _RATE_EPS = 1e-9
 _SENSOR_BLOCK = 1024  #: sensor noise is drawn this many ticks ahead (a generator used only by it)
+
+
+_default_threads: int | None = None
+
+
+def set_default_threads(threads: int | None) -> None:
+    """Threads of every BatchWorld made without ``threads=`` in this process (None: all cores).
+
+    Process pools running one simulation per job set 1, so jobs do not fight over cores.
+    """
+    global _default_threads
+    if threads is not None and (isinstance(threads, bool) or not isinstance(threads, int) or threads < 1):
+        raise ValueError(f"threads must be an integer >= 1 or None, got {threads!r}")
+    _default_threads = threads
 
 
 def _unsupported(sc: Scenario) -> tuple[str, str] | None:
@@ -123,6 +141,10 @@ class BatchWorld:
     noise_streams
         ``"per_robot"`` (World's draws, the default) or ``"batch"`` (one generator for the
         whole (n, N) block of (11)'s noise; see the module docstring).
+    threads
+        threads the particle filters' rows are shared over (the caller's included);
+        ``None``: :func:`set_default_threads`'s, else every core this process may use (at
+        most one per robot). The numbers do not depend on it.
 
     Raises
     ------
@@ -130,7 +152,8 @@ class BatchWorld:
         the scenario uses a setting the batch world does not model (the key is named).
     """
 
-    def __init__(self, scenario: Scenario, seed: int, noise_streams: str = "per_robot"):
+    def __init__(self, scenario: Scenario, seed: int, noise_streams: str = "per_robot",
+                 threads: int | None = None):
         bad = _unsupported(scenario)
         if bad is not None:
             raise ConfigError(bad[1], key=bad[0])
@@ -139,6 +162,9 @@ class BatchWorld:
         sc = self.sc = scenario
         self.seed = seed
         self.noise_streams = noise_streams
+        if threads is None:
+            threads = _default_threads if _default_threads is not None else min(n_cores(), len(sc.robots))
+        self.threads = threads
         n = self.n = len(sc.robots)
         N = self.N = sc.particle_filter.particles
         self.dt = sc.sim.dt
@@ -201,14 +227,17 @@ class BatchWorld:
         self.R = pfc.noise_variance
         self._resample = RESAMPLERS[pfc.resampler]
         self._rough = pfc.roughening / math.sqrt(N)
+        self._cloud = np.empty((2, N))  # a resample's gathered cloud
+        self._z = np.empty((N, 2))  # roughening draws, (N, 2) as ParticleFilter draws them
         self._peaks = np.empty(n)
         self._sums = np.empty((n, 4))
         self._d2 = np.empty(n)
         self._readings = np.empty(n)
-        kind = pfc.predict_noise
-        self._noise_draws = [(rng.random if kind == "uniform" else rng.standard_normal, self.noise[i])
-                             for i, rng in enumerate(self.pf_rngs)]
-        self._noise_scale = math.sqrt(self.R)
+        addresses = np.array([generator_addresses(rng) for rng in self.pf_rngs], np.uint64).reshape(n, 2)
+        self._draw_fn = addresses[:, 0].copy()  #: each robot's generator, drawn from in the kernel
+        self._draw_state = addresses[:, 1].copy()
+        self._noise_scale = 0.0 if pfc.predict_noise == "none" else math.sqrt(self.R)
+        self._draw_in_kernel = pfc.predict_noise == "uniform" and self.batch_rng is None
         self._ess_min = pfc.resample_threshold * N
         self._active = np.zeros(n, bool)
         self._code = np.zeros(n, np.int64)
@@ -217,6 +246,13 @@ class BatchWorld:
         self.pf_resamples = np.zeros(n, np.int64)
         self.pf_reinitialisations = np.zeros(n, np.int64)
         self.pf_skipped = np.zeros(n, np.int64)
+        # (11)-(14) of every robot per tick, the rows shared by this thread and threads - 1 helpers
+        mdl = self.model
+        self._rows = RowThreads(K.pf_serve, K.pf_work, (
+            self.P, self.hand, self.noise, bool(self._draw_in_kernel), self._draw_fn, self._draw_state,
+            float(self._noise_scale), self._readings, self._active, float(mdl.offset),
+            float(mdl._half_slope), float(mdl._min_d2), 0.5 / self.R, self.log_w, self.weights,
+            float(self._ess_min), self._sums, self.estimate, self._code), self.threads)
 
         # neighbour tables: receiver r x sender s
         self.have = np.zeros((n, n), bool)
@@ -291,36 +327,28 @@ class BatchWorld:
         self.estimate[i] = self.P[i].mean(axis=1)
 
     def _resample_and_roughen(self, i: int, total: float) -> None:
+        """ParticleFilter._resample_and_roughen for robot i: the same kernels, the same draws."""
         pfc = self.sc.particle_filter
         rng = self.pf_rngs[i]
         w = self.weights[i]
         w *= 1.0 / total  # (13)
         idx = self._resample(w, rng)
         p = self.P[i]
-        p[:] = p[:, idx]
+        ext = gather(p, idx, self._cloud)  # the resampled cloud, and its extent per axis
+        p[:] = self._cloud
         self.log_w[i].fill(0.0)
         self.pf_resamples[i] += 1
         if pfc.roughening > 0 or pfc.min_jitter > 0:
-            extent = p.max(axis=1) - p.min(axis=1)
-            sigma = np.maximum(self._rough * extent, pfc.min_jitter)
-            cloud = p.T
-            cloud += rng.standard_normal((self.N, 2)) * sigma
-            np.clip(cloud, self.lo, self.hi, out=cloud)
+            sigma = np.maximum(self._rough * np.asarray(ext), pfc.min_jitter)
+            jitter(p, rng.standard_normal(out=self._z), sigma, self.lo, self.hi)
         self.estimate[i] = p.mean(axis=1)  # (14)
 
     def _draw_predict_noise(self) -> None:
-        """The rand term of (11), unscaled, for every robot (scaled inside pf_accumulate)."""
-        kind = self.sc.particle_filter.predict_noise
-        if kind == "none":
-            return  # the buffer stays zero
-        if self.batch_rng is not None:
-            if kind == "uniform":
-                self.batch_rng.random(out=self.noise)
-            else:
-                self.batch_rng.standard_normal(out=self.noise)
-            return
-        for draw, row in self._noise_draws:
-            draw(out=row)
+        """The batch stream: the rand term of (11), unscaled, for every robot in one call."""
+        if self.sc.particle_filter.predict_noise == "uniform":
+            self.batch_rng.random(out=self.noise)
+        else:
+            self.batch_rng.standard_normal(out=self.noise)
 
     def _sensor_noise_column(self) -> np.ndarray:
         """sqrt(R) rand of each robot's sensor for this tick, drawn a block of ticks ahead."""
@@ -341,35 +369,26 @@ class BatchWorld:
         return col
 
     def _update_pf(self) -> None:
-        """Readings, then (11)-(14) for all robots: compiled passes, log, max, exp on (n, N)."""
+        """Readings, then (11)-(14) for all robots in one compiled kernel over the rows."""
         mdl = self.model
         d2 = self._d2
         K.sensor_d2(self.hand, self.source[0], self.source[1], mdl._min_d2, d2)
         np.log(d2, out=d2)
-        buf = self.scratch
         active = self._active
-        K.pf_distances(self.P, self.hand, d2, self._sensor_noise_column(), mdl.offset,
-                       mdl._half_slope, mdl._min_d2, self._readings, active, buf)
-        all_active = active.all()
-        if all_active or self.batch_rng is not None:
-            self._draw_predict_noise()
-        else:  # World draws only for the filters that update
+        K.pf_readings(self.hand, d2, self._sensor_noise_column(), mdl.offset, mdl._half_slope,
+                      self._readings, active)
+        kind = self.sc.particle_filter.predict_noise
+        draw = self._draw_in_kernel
+        if not active.all():
             self.pf_skipped += ~active
-            kind = self.sc.particle_filter.predict_noise
-            for i in np.flatnonzero(active):
-                if kind == "uniform":
-                    self.pf_rngs[i].random(out=self.noise[i])
-                elif kind == "gaussian":
+        if kind != "none" and not draw:
+            if self.batch_rng is not None:
+                self._draw_predict_noise()
+            else:  # gaussian: numpy's draws, row by row, for the filters that update
+                for i in np.flatnonzero(active):
                     self.pf_rngs[i].standard_normal(out=self.noise[i])
-        np.log(buf, out=buf)
-        K.pf_accumulate(buf, self.noise, self._noise_scale, self._readings, active, mdl.offset,
-                        mdl._half_slope, 0.5 / self.R, self.log_w)
-        peaks = self.log_w.max(axis=1, out=self._peaks)
-        K.pf_shift(self.log_w, peaks, active)
-        np.exp(self.log_w, out=self.weights)
         code = self._code
-        K.pf_moments(self.weights, self.P, active, peaks, self._ess_min, self._sums,
-                     self.estimate, code)
+        self._rows.run()
         if code.max() > 0:
             for i in np.flatnonzero(code == 2):  # degenerate weights: start again
                 self.pf_reinitialisations[i] += 1
@@ -462,6 +481,10 @@ class BatchWorld:
             self.pend_any[slot] = bool(mask.any())
         self.k += 1
 
+    def close(self) -> None:
+        """Stop the helper threads now (they also stop when the world is garbage-collected)."""
+        self._rows.close()
+
     def leader_positions(self) -> np.ndarray:
         """(n, 2) the leaders after this tick's step, NaN for robots that host none."""
         out = self.lx.copy()
@@ -533,9 +556,14 @@ class BatchWorld:
             })
 
 
-def run_batch(scenario: Scenario, seed: int, progress=None, noise_streams: str = "per_robot") -> RunResult:
-    """One seeded run of a scenario in the batch world."""
-    return BatchWorld(scenario, seed, noise_streams).run(progress)
+def run_batch(scenario: Scenario, seed: int, progress=None, noise_streams: str = "per_robot",
+              threads: int | None = None) -> RunResult:
+    """One seeded run of a scenario in the batch world (its helper threads stopped after)."""
+    world = BatchWorld(scenario, seed, noise_streams, threads)
+    try:
+        return world.run(progress)
+    finally:
+        world.close()
 
 
 def grid_team(scenario: Scenario, n: int, spacing: float = 1.0) -> Scenario:

@@ -1,0 +1,279 @@
+"""Share a compiled kernel's rows out over threads that never hand work over through Python.
+
+The batch world's particle filters are independent rows, each robot drawing from its own
+generator, so which thread computes a row changes no number. Three measurements on this
+project's 2-core VM shaped the design:
+
+- waking a thread blocked on ``threading.Event`` takes 12 us at the median and 66 us at
+  the 90th percentile, and a thread that wants the GIL back after a ``nogil`` call waits as
+  long again: an Event round trip per tick cost 100 us with an empty kernel, and sharing
+  the filters' rows that way gained 10 % instead of the 1.9x two free-running threads reach;
+- numba's ``parallel=True`` is fastest with GNU OpenMP, which aborts any process that forks
+  after using it (``qbot sim --jobs``, the pty emulators), and was 2.6x slower than one
+  thread with numba's fork-safe work queue.
+
+So each helper thread stays inside one ``nogil`` compiled loop (``serve``) for as long as
+ticks keep coming, and the ticks are handed over through a small int64 control array with
+atomic operations::
+
+    ctrl[CLAIMS]   rows of this tick taken from the front (the caller) and from the back
+                   (helpers), two 32-bit counts in one word; ctrl[DONE] rows finished
+    ctrl[ASLEEP]   a helper stopped spinning and sleeps on its Event; ctrl[STOP] leave
+
+The caller posts a tick, works on rows itself (``work``), and spins until every row of the
+tick is done (at most one row's time, a few us). A helper claims rows while there are any,
+spins while there are none, and after about a millisecond without work goes to sleep on
+its Event (the caller wakes it when it next posts; the announce-then-recheck order of
+ASLEEP and CLAIMS means no wake-up is lost). A claim is a compare-and-swap on CLAIMS, so
+rows are never claimed twice; the caller reopens CLAIMS only after every row of the last
+tick is done, so a helper never works on a tick that is not current.
+
+Kernels written for it: ``serve(ctrl, n, *args)`` loops ``row = serve_claim(ctrl, n)``
+until it returns -1 (stop) and ``work(ctrl, n, *args)`` loops ``row = work_claim(ctrl, n)``
+until -1 and ends with ``wait_done(ctrl, n)``; each calls ``row_done(ctrl)`` after a row.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import threading
+import weakref
+from collections.abc import Callable
+
+import numba
+import numpy as np
+from llvmlite import ir
+from numba import types
+from numba.core import cgutils
+from numba.extending import intrinsic
+
+CLAIMS, DONE, ASLEEP, STOP = range(4)
+#: empty polls of the control array before a helper goes to sleep (about 1 ms here)
+IDLE_POLLS = 200_000
+
+
+def _pointer(context, builder, signature, args):
+    aryty = signature.args[0]
+    ary = context.make_array(aryty)(context, builder, args[0])
+    return cgutils.get_item_pointer(context, builder, aryty, ary, [args[1]])
+
+
+@intrinsic
+def atomic_load(typingctx, arr, idx):
+    """``arr[idx]`` of an int64 array, loaded atomically (never hoisted out of a loop)."""
+    def codegen(context, builder, signature, args):
+        return builder.load_atomic(_pointer(context, builder, signature, args), "seq_cst", 8)
+    return types.int64(arr, types.intp), codegen
+
+
+@intrinsic
+def atomic_store(typingctx, arr, idx, val):
+    """``arr[idx] = val`` atomically."""
+    def codegen(context, builder, signature, args):
+        builder.store_atomic(args[2], _pointer(context, builder, signature, args), "seq_cst", 8)
+        return context.get_dummy_value()
+    return types.none(arr, types.intp, types.int64), codegen
+
+
+@intrinsic
+def atomic_add(typingctx, arr, idx, val):
+    """``arr[idx] += val`` atomically; returns the old value."""
+    def codegen(context, builder, signature, args):
+        return builder.atomic_rmw("add", _pointer(context, builder, signature, args), args[2], "seq_cst")
+    return types.int64(arr, types.intp, types.int64), codegen
+
+
+@intrinsic
+def atomic_cas(typingctx, arr, idx, expected, new):
+    """Set ``arr[idx] = new`` if it holds ``expected``; True if it did."""
+    def codegen(context, builder, signature, args):
+        pair = builder.cmpxchg(_pointer(context, builder, signature, args), args[2], args[3],
+                               "seq_cst", "seq_cst")
+        return builder.extract_value(pair, 1)
+    return types.boolean(arr, types.intp, types.int64, types.int64), codegen
+
+
+_ARCH = platform.machine().lower()
+
+
+@intrinsic
+def cpu_relax(typingctx):
+    """A spin-wait hint (x86 ``pause``, ARM ``yield``): a spinning thread leaves the core's
+    execution units to its sibling (the two vCPUs here behave like one core's two threads)."""
+    def codegen(context, builder, signature, args):
+        mod = builder.module
+        if _ARCH in ("x86_64", "amd64"):
+            fn = cgutils.get_or_insert_function(mod, ir.FunctionType(ir.VoidType(), []), "llvm.x86.sse2.pause")
+            builder.call(fn, [])
+        elif _ARCH in ("aarch64", "arm64"):  # hint #1 is YIELD
+            fnty = ir.FunctionType(ir.VoidType(), [ir.IntType(32)])
+            fn = cgutils.get_or_insert_function(mod, fnty, "llvm.aarch64.hint")
+            builder.call(fn, [ir.Constant(ir.IntType(32), 1)])
+        return context.get_dummy_value()
+    return types.none(), codegen
+
+
+@numba.njit(inline="always")
+def _try_claim(ctrl, n, from_back):
+    """A row of the posted tick, or -1 if all its rows are claimed.
+
+    CLAIMS packs the rows taken from the front (low 32 bits: the caller's) and from the back
+    (high 32 bits: the helpers'), so each thread keeps to the same rows tick after tick, and
+    their data stays in its core's cache.
+    """
+    while True:
+        word = atomic_load(ctrl, CLAIMS)
+        front = word & 0xFFFFFFFF
+        back = word >> 32
+        if front + back >= n:
+            return -1
+        if from_back:
+            if atomic_cas(ctrl, CLAIMS, word, word + (1 << 32)):
+                return n - 1 - back
+        elif atomic_cas(ctrl, CLAIMS, word, word + 1):
+            return front
+
+
+@numba.njit(inline="always")
+def row_done(ctrl):
+    atomic_add(ctrl, DONE, 1)
+
+
+@numba.njit(inline="always")
+def work_claim(ctrl, n):
+    """The caller's next row of the tick it posted, -1 when none is left."""
+    return _try_claim(ctrl, n, False)
+
+
+@numba.njit(inline="always")
+def wait_done(ctrl, n):
+    """Spin until every row of the posted tick is done (helpers finish their last row)."""
+    while atomic_load(ctrl, DONE) < n:
+        cpu_relax()
+
+
+@numba.njit(inline="always")
+def serve_claim(ctrl, n):
+    """A helper's next row: spins for work; -1 to stop or, after IDLE_POLLS, to sleep."""
+    idle = 0
+    while True:
+        if atomic_load(ctrl, STOP):
+            return -1
+        row = _try_claim(ctrl, n, True)
+        if row >= 0:
+            return row
+        cpu_relax()
+        idle += 1
+        if idle >= IDLE_POLLS:
+            atomic_store(ctrl, ASLEEP, 1)  # announce, then look once more: no lost wake-up
+            row = _try_claim(ctrl, n, True)
+            if row >= 0:
+                atomic_store(ctrl, ASLEEP, 0)
+                return row
+            return -1
+
+
+@numba.njit(nogil=True, cache=True)
+def post(ctrl):
+    """Post a tick (its inputs are in place); True if a helper sleeps and must be woken."""
+    atomic_store(ctrl, DONE, 0)
+    atomic_store(ctrl, CLAIMS, 0)  # the rows are open for claims from here on
+    return atomic_load(ctrl, ASLEEP) != 0
+
+
+@numba.njit(nogil=True, cache=True)
+def _awake(ctrl):
+    atomic_store(ctrl, ASLEEP, 0)
+
+
+@numba.njit(nogil=True, cache=True)
+def _stop(ctrl):
+    atomic_store(ctrl, STOP, 1)
+
+
+def available_cores() -> int:
+    """The cores this process may run on (its CPU affinity), at least 1."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):  # pragma: no cover - not Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def _help(ctrl: np.ndarray, go: threading.Event, serve: Callable, args: tuple, errors: list) -> None:
+    try:
+        while not ctrl[STOP]:
+            serve(ctrl, *args)  # returns to stop, or to sleep after ~1 ms without work
+            if ctrl[STOP]:
+                return
+            go.wait()
+            go.clear()
+            _awake(ctrl)
+    except BaseException as exc:  # pragma: no cover - the kernels do not raise
+        errors.append(exc)
+        _stop(ctrl)
+
+
+def _shutdown(ctrl: np.ndarray, go: list[threading.Event], helpers: list[threading.Thread]) -> None:
+    _stop(ctrl)
+    for ev in go:
+        ev.set()
+    for h in helpers:
+        if h is not threading.current_thread():
+            h.join()
+
+
+class RowThreads:
+    """One kernel's rows shared by the caller and ``threads - 1`` helper threads.
+
+    Parameters
+    ----------
+    serve, work
+        the helper's and the caller's compiled kernels (see the module docstring), both
+        called as ``kernel(ctrl, *args)``; ``args`` are fixed for the object's lifetime
+        (arrays the caller refills between ticks).
+    args
+        the arguments after ``ctrl``.
+    threads
+        threads to use, the caller's own included (1: no helper, the caller does every row).
+
+    The helpers stop on :meth:`close`, on leaving a ``with`` block, or when the object is
+    garbage-collected. While ticks keep coming a helper spins between them (a busy core);
+    give ``threads=1`` where cores are shared with other work, e.g. one process per job.
+    """
+
+    def __init__(self, serve: Callable, work: Callable, args: tuple, threads: int = 1):
+        if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
+            raise ValueError(f"threads must be an integer >= 1, got {threads!r}")
+        self.threads = threads
+        self.ctrl = np.zeros(8, np.int64)
+        self.ctrl[CLAIMS] = 1 << 62  # no tick posted: nothing to claim
+        self._work, self._args = work, args
+        self._errors: list[BaseException] = []
+        self._go = [threading.Event() for _ in range(threads - 1)]
+        helpers = [threading.Thread(target=_help, args=(self.ctrl, go, serve, args, self._errors),
+                                    name=f"rows-{k + 1}", daemon=True) for k, go in enumerate(self._go)]
+        for h in helpers:
+            h.start()
+        self._finalizer = weakref.finalize(self, _shutdown, self.ctrl, self._go, helpers)
+
+    def run(self) -> None:
+        """One tick: post it, work on its rows, return when all are done."""
+        if self._errors:  # pragma: no cover - the kernels do not raise
+            raise self._errors[0]
+        if self.ctrl[STOP]:
+            raise RuntimeError("RowThreads is closed")
+        if post(self.ctrl):
+            for go in self._go:
+                go.set()
+        self._work(self.ctrl, *self._args)
+
+    def close(self) -> None:
+        """Stop the helper threads (idempotent)."""
+        self._finalizer()
+
+    def __enter__(self) -> "RowThreads":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

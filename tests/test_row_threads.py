@@ -1,0 +1,93 @@
+"""Rows shared over threads: every row once per tick, the same numbers for any thread count."""
+
+import gc
+import threading
+import time
+
+import numba
+import numpy as np
+import pytest
+
+from sim_backend.batch_world import run_batch
+from sim_backend.row_threads import RowThreads, row_done, serve_claim, wait_done, work_claim
+
+from .conftest import short_case1
+
+
+@numba.njit(nogil=True)
+def _row(i, tick, hits, who, me):
+    x = 0.0
+    for k in range(20000):  # a few us: long enough for a helper to wake within a tick
+        x += k * 1e-9
+    tick[0] = x
+    hits[i] += 1
+    who[i] = me
+
+
+@numba.njit(nogil=True)
+def _work(ctrl, tick, hits, who):
+    n = hits.shape[0]
+    i = work_claim(ctrl, n)
+    while i >= 0:
+        _row(i, tick, hits, who, 0)
+        row_done(ctrl)
+        i = work_claim(ctrl, n)
+    wait_done(ctrl, n)
+
+
+@numba.njit(nogil=True)
+def _serve(ctrl, tick, hits, who):
+    n = hits.shape[0]
+    i = serve_claim(ctrl, n)
+    while i >= 0:
+        _row(i, tick, hits, who, 1)
+        row_done(ctrl)
+        i = serve_claim(ctrl, n)
+
+
+@pytest.mark.parametrize("threads", [1, 2, 3])
+def test_every_row_is_done_once_per_tick(threads):
+    hits, who, tick = np.zeros(37, np.int64), np.full(37, -1), np.zeros(1)
+    with RowThreads(_serve, _work, (tick, hits, who), threads) as rt:
+        for k in range(1, 301):
+            rt.run()
+            assert np.all(hits == k), f"tick {k}: rows done {hits.tolist()}"
+    if threads == 1:
+        assert np.all(who == 0)
+
+
+def test_a_sleeping_helper_is_woken_and_helpers_stop():
+    hits, who, tick = np.zeros(64, np.int64), np.full(64, -1), np.zeros(1)
+    before = threading.active_count()
+    rt = RowThreads(_serve, _work, (tick, hits, who), 2)
+    assert threading.active_count() == before + 1
+    rt.run()
+    time.sleep(0.05)  # idle far past the spin: the helper sleeps on its Event
+    helped = 0
+    for k in range(200):
+        who.fill(-1)
+        rt.run()
+        helped += int((who == 1).sum())
+    assert np.all(hits == 201) and helped > 0  # the helper came back and took rows
+    rt.close()
+    rt.close()
+    assert threading.active_count() == before
+    with pytest.raises(RuntimeError):
+        rt.run()
+    RowThreads(_serve, _work, (tick, hits, who), 2)  # dropped at once: garbage collection stops it
+    gc.collect()
+    assert threading.active_count() == before
+
+
+def test_bad_thread_counts_are_refused():
+    for bad in (0, -1, 1.5, True, "2"):
+        with pytest.raises(ValueError):
+            RowThreads(_serve, _work, (), bad)
+
+
+def test_batch_world_numbers_do_not_depend_on_threads():
+    sc = short_case1("sim.duration=0.3", "particle_filter.particles=700")
+    one, two = run_batch(sc, 5, threads=1), run_batch(sc, 5, threads=2)
+    for name in ("body", "fused", "le_t"):
+        np.testing.assert_array_equal(getattr(one, name), getattr(two, name))
+    assert one.events == two.events and one.counters == two.counters
