@@ -1,4 +1,4 @@
-"""Fused kernels of one particle-filter update, eqs. (11)-(14), in two passes over the data.
+"""Fused kernels of one particle-filter update, eqs. (11)-(14), in a few passes over the data.
 
 Per particle m, with the noise draws u_m of (11) already in a buffer::
 
@@ -13,9 +13,17 @@ then::
     (13) w'_m = w_m / S,  ESS = S^2 / Q,  estimate (14) in expectation = E / S
 
 Both forms take preallocated arrays and allocate nothing on the large arrays. ``numba``
-compiles the loops when it is installed (x86-64 and ARM); without it the numpy form runs,
-with the same results to floating-point tolerance (a test checks both against the literal
-transcription of (11)-(14), and against each other).
+compiles the loops when it is installed (x86-64 and ARM): the noise draws straight from the
+generator's state, then one vectorised loop for the distances, (11) and (12) with
+:func:`qbot_runtime.vmath.vlog`, the peak, and one for the shift and
+:func:`~qbot_runtime.vmath.exp_weight` followed by the sums. Without numba the numpy form
+runs, with the same results to floating-point tolerance (a test checks both against the
+literal transcription of (11)-(14), and against each other).
+
+numba caches compiled kernels per source file: a kernel that inlines code from another
+module (the batch world inlines :func:`weigh_row`) is not recompiled when only that module
+changes. After editing this module or :mod:`qbot_runtime.vmath` in a working copy, delete
+the ``*.nbi``/``*.nbc`` files under ``__pycache__`` (an installed release has fresh ones).
 """
 
 from __future__ import annotations

@@ -22,7 +22,8 @@ One tick at t = k dt (the order of ``RobotCore.step``)::
 
     deliveries due now -> neighbour tables      packets sent D ticks ago, D = max(1, latency/dt)
     bodies -> poses, encoders -> x_i, v_i       (3), (4)
-    sensor readings; particle filters           (11)-(14) on the (n, N) block
+    sensor readings; particle filters           (11)-(14), one fused row per robot, the rows
+                                                shared over the cores (sim_backend.row_threads)
     linked sets, fusion, leaders                (15), (32), (8)
     ||M|| of the views that changed             cached by adjacency pattern
     triggers, packets, consensus, torques       (16), (17), (35), (5)-(7)
@@ -39,16 +40,18 @@ The seed is spread exactly as World spreads it (``SeedSequence(seed).spawn(3 n +
 k's particle filter, mocap and sensor generators, then the channel's), and each generator is
 used for the same draws in the same order as World uses it. With ``noise_streams="per_robot"``
 (the default) the rand term of (11) is drawn row by row from each robot's own generator, so a
-BatchWorld run repeats World's run number for number; the loop of n generator calls costs
-about 0.5 us per robot per tick on top of the draws themselves (PCG64, about 2.3 ns a
-double). ``noise_streams="batch"`` draws the whole (n, N) block in one call from one extra
+BatchWorld run repeats World's run number for number: uniform draws are made inside the
+compiled row kernel from the generator's own state (:func:`qbot_runtime.vmath.next_double`,
+PCG64 about 2.3 ns a double, no per-call overhead), gaussian ones by numpy row by row.
+Which thread computes a row changes no draw and no number. ``noise_streams="batch"`` draws the whole (n, N) block in one call from one extra
 generator, an SFC64 (about 1.5 ns a double): reproducible, but a different run from World's.
 Resampling and roughening always draw from the robot's own generator.
 
 Equivalence with World
 ----------------------
 The kernels repeat World's floating-point operations in World's order, with the same libm
-functions and the same numpy ufuncs for ``log`` and ``exp``, so runs agree bit for bit. What
+functions, and the particle filters inline the very row code of World's filters
+(:func:`qbot_runtime.pf_kernels.weigh_row`, same compile flags), so runs agree bit for bit. What
 can separate them is ``math.hypot``: Python's own algorithm (trigger, range tests) and libm's
 ``hypot`` (used here) differ by one ulp in about 0.6 % of the calls; that changes a decision
 only when a threshold comparison (g_i > 0, a distance against the range) falls within an ulp,
