@@ -163,7 +163,8 @@ def _pf_row(i, P, hand, noise, draw, fns, states, scale, readings, active, offse
 # -- neighbour table ------------------------------------------------------------------------------
 @_jit
 def receive(now, mask, m_pos, m_vel, m_est, m_seq, have, rpos, rvel, rest, rseq, rtime, lost,
-            received, dirty, view_changed, view_adj, m_linked, track, timeout, rng, counts):
+            received, dirty, view_changed, view_adj, m_linked, budget, moved, track, timeout, rng,
+            counts):
     """Deliver the frames of ``mask[s, r]`` and expire silent neighbours.
 
     The rules of :class:`qbot_runtime.neighbour_table.NeighbourTable`: a first frame (or one
@@ -173,24 +174,16 @@ def receive(now, mask, m_pos, m_vel, m_est, m_seq, have, rpos, rvel, rest, rseq,
 
     For ||M||, ``view_adj[r, j, k]`` says whether j and k are within range as r last heard
     them, kept for the pairs of robots in r's view (``m_linked[r]``, its linked set of the
-    last tick): a new position of s updates its pairs; a flip, or a pair on the range
-    boundary, flags ``view_changed[r]`` (only with ``track``: ||M|| not fixed by the
-    scenario). ``counts`` gets (expired, duplicates, resyncs) added.
+    last tick); a flip, or a pair on the range boundary, flags ``view_changed[r]`` (only
+    with ``track``: ||M|| not fixed by the scenario). The pairs are not recomputed at every
+    delivery: ``budget[r]`` is the smallest |d_jk - range| over r's view at its last full
+    evaluation and ``moved[r]`` the path the view's positions have made since, and as no
+    pair distance can have changed by more than ``moved[r]``, the view is evaluated again
+    (:func:`_evaluate_view`) only once ``moved[r]`` reaches ``budget[r]``. ``counts`` gets
+    (expired, duplicates, resyncs) added.
     """
     n = have.shape[0]
-    rng2 = rng * rng
-    lo2 = rng2 * (1.0 - _BAND)
-    hi2 = rng2 * (1.0 + _BAND)
-    views = np.empty((n, n), np.int64)  # views[r, :size[r]]: the robots of r's view
-    size = np.zeros(n, np.int64)
-    if track:
-        for r in range(n):
-            c = 0
-            for k in range(n):
-                if m_linked[r, k]:
-                    views[r, c] = k
-                    c += 1
-            size[r] = c
+    members = np.empty(n, np.int64)
     for s in range(n):
         for r in range(n):
             if not mask[s, r]:
@@ -222,6 +215,10 @@ def receive(now, mask, m_pos, m_vel, m_est, m_seq, have, rpos, rvel, rest, rseq,
                 continue
             p0 = m_pos[s, 0]
             p1 = m_pos[s, 1]
+            if track and m_linked[r, s]:
+                dx = p0 - rpos[r, s, 0]
+                dy = p1 - rpos[r, s, 1]
+                moved[r] += math.sqrt(dx * dx + dy * dy)  # a bound: no need for hypot's last bit
             rpos[r, s, 0] = p0
             rpos[r, s, 1] = p1
             rvel[r, s, 0] = m_vel[s, 0]
@@ -231,30 +228,10 @@ def receive(now, mask, m_pos, m_vel, m_est, m_seq, have, rpos, rvel, rest, rseq,
             rseq[r, s] = m_seq[s]
             rtime[r, s] = now
             dirty[r] = True
-            # pairs (s, k) of r's view with the robots it linked at the last tick (the
-            # others enter through refresh_view when they join): a flip, or a pair on the
-            # range boundary, changes the view
-            if not track or not m_linked[r, s]:
-                continue
-            flip = False
-            for c in range(size[r]):
-                k = views[r, c]
-                if k == s:
-                    continue
-                dx = p0 - rpos[r, k, 0]
-                dy = p1 - rpos[r, k, 1]
-                d2 = dx * dx + dy * dy
-                if lo2 <= d2 <= hi2:
-                    a = math.hypot(dx, dy) < rng
-                    flip = True
-                else:
-                    a = d2 < rng2
-                if a != view_adj[r, s, k]:
-                    view_adj[r, s, k] = a
-                    view_adj[r, k, s] = a
-                    flip = True
-            if flip:
-                view_changed[r] = True
+            if track and m_linked[r, s] and moved[r] >= budget[r]:
+                if _evaluate_view(r, m_linked, rpos, view_adj, rng, budget, members):
+                    view_changed[r] = True
+                moved[r] = 0.0
     if timeout > 0.0:
         for r in range(n):
             for s in range(n):
@@ -263,6 +240,51 @@ def receive(now, mask, m_pos, m_vel, m_est, m_seq, have, rpos, rvel, rest, rseq,
                     dirty[r] = True
                     view_changed[r] = True
                     counts[0] += 1
+
+
+#: the budget is kept this far below the smallest slack (rounding of the distances)
+_SLACK_MARGIN = 1e-9
+
+
+@numba.njit(inline="always")
+def _evaluate_view(r, m_linked, rpos, view_adj, rng, budget, members):
+    """Every pair of r's view against the range; True if one flipped or sits on the boundary.
+
+    Sets ``budget[r]`` to the smallest |d_jk - range| of the view, less a margin.
+    ``members`` is scratch of length n.
+    """
+    n = m_linked.shape[0]
+    v = 0
+    for j in range(n):
+        if m_linked[r, j]:
+            members[v] = j
+            v += 1
+    rng2 = rng * rng
+    lo2 = rng2 * (1.0 - _BAND)
+    hi2 = rng2 * (1.0 + _BAND)
+    changed = False
+    slack = math.inf
+    for a_ in range(v):
+        j = members[a_]
+        xj = rpos[r, j, 0]
+        yj = rpos[r, j, 1]
+        for b_ in range(a_ + 1, v):
+            k = members[b_]
+            dx = xj - rpos[r, k, 0]
+            dy = yj - rpos[r, k, 1]
+            d2 = dx * dx + dy * dy
+            if lo2 <= d2 <= hi2:
+                a = math.hypot(dx, dy) < rng
+                changed = True
+            else:
+                a = d2 < rng2
+            if a != view_adj[r, j, k]:
+                view_adj[r, j, k] = a
+                view_adj[r, k, j] = a
+                changed = True
+            slack = min(slack, abs(math.sqrt(d2) - rng))
+    budget[r] = slack - _SLACK_MARGIN
+    return changed
 
 
 @_jit
@@ -334,12 +356,14 @@ def sense(body, prm, state, hand, hvel):
 
 
 @numba.njit(inline="always")
-def refresh_view(i, linked, m_linked, rpos, view_adj, rng, rng2):
-    """Pairs of robot i's view for the robots that joined its linked set this tick."""
+def refresh_view(i, linked, m_linked, rpos, view_adj, rng, rng2, budget):
+    """Pairs of robot i's view for the robots that joined its linked set this tick; a join
+    spends the view's slack budget, so the next delivery evaluates the whole view again."""
     n = linked.shape[0]
     for j in range(n):
         if not linked[i, j] or m_linked[i, j]:
             continue
+        budget[i] = -1.0
         for k in range(n):
             if k != j and linked[i, k]:
                 a = _within(rpos[i, j, 0] - rpos[i, k, 0], rpos[i, j, 1] - rpos[i, k, 1], rng, rng2)
@@ -351,7 +375,7 @@ def refresh_view(i, linked, m_linked, rpos, view_adj, rng, rng2):
 @_jit
 def relate(hand, p_s, have, rpos, rest, order, informed, offsets, leader_offset, include_self,
            prm, linked, fused, leader_init, lx, lv, m_linked, view_changed, view_adj, track,
-           u_linked, dirty):
+           u_linked, dirty, budget):
     """a_ij, (15) over the robots heard within range, (32) + (8) for the informed robots."""
     n = hand.shape[0]
     rng = prm[P_RANGE]
@@ -376,7 +400,7 @@ def relate(hand, p_s, have, rpos, rest, order, informed, offsets, leader_offset,
                 u_linked[i, j] = a
                 dirty[i] = True
         if track and view_changed[i]:
-            refresh_view(i, linked, m_linked, rpos, view_adj, rng, rng2)
+            refresh_view(i, linked, m_linked, rpos, view_adj, rng, rng2, budget)
         # (15): [p_s] + linked estimates (by sender id), mean; own estimate when alone
         k = 0
         fx = 0.0

@@ -296,6 +296,8 @@ class BatchWorld:
         self.u_linked = np.zeros((n, n), bool)  #: the linked sets when u was last computed
         self.view_changed = np.ones(n, bool)
         self.view_adj = np.zeros((n, n, n), bool)  #: [r, j, k]: j, k within range as r heard them
+        self.view_budget = np.full(n, -1.0)  #: slack of r's view at its last evaluation (receive)
+        self.view_moved = np.zeros(n)  #: path of r's view's positions since then
         self._m_cache: dict[bytes, float] = {}  #: World's signature (a, b) -> ||M||
         self._view_cache: dict[bytes, float] = {}  #: view_keys key -> ||M||
         self._keys = np.zeros((n, (1 + n + n * (n - 1) // 2 + 7) // 8), np.uint8)
@@ -445,8 +447,8 @@ class BatchWorld:
             K.receive(t, self.pend_mask[slot], self.pend_pos[slot], self.pend_vel[slot],
                       self.pend_est[slot], self.pend_seq[slot], self.have, self.rpos, self.rvel,
                       self.rest, self.rseq, self.rtime, self.lost, self.radio_received, self.dirty,
-                      self.view_changed, self.view_adj, self.m_linked, self.m_fixed is None, timeout, self.prm[K.P_RANGE],
-                      self.table_counts)
+                      self.view_changed, self.view_adj, self.m_linked, self.view_budget, self.view_moved,
+                      self.m_fixed is None, timeout, self.prm[K.P_RANGE], self.table_counts)
             self.pend_mask[slot].fill(False)
             self.pend_any[slot] = False
         K.sense(self.body, self.prm, self.state, self.hand, self.hand_velocity)
@@ -454,7 +456,8 @@ class BatchWorld:
         K.relate(self.hand, self.estimate, self.have, self.rpos, self.rest, self.order,
                  self.informed, self.offsets, self.leader_offset, self.include_self, self.prm,
                  self.linked, self.fused, self.leader_init, self.lx, self.lv, self.m_linked,
-                 self.view_changed, self.view_adj, self.m_fixed is None, self.u_linked, self.dirty)
+                 self.view_changed, self.view_adj, self.m_fixed is None, self.u_linked, self.dirty,
+                 self.view_budget)
         self._update_m_norm()
         # fused and the leader as the robots used them this tick (act advances the bodies)
         K.act(t, self.prm, self.m_norm, self.hand, self.hand_velocity, self.state, self.estimate,

@@ -13,9 +13,11 @@ from sim_backend.world import World, run_once
 from .conftest import short_case1
 
 
-def _compare_ticks(sc, seed, ticks, tol=1e-6):
+def _compare_ticks(sc, seed, ticks, tol=1e-6, out=None):
     """Step World and BatchWorld side by side; every per-tick quantity must agree."""
     w, b = World(sc, seed), BatchWorld(sc, seed)
+    if out is not None:
+        out.append(b)
     fired_total = 0
     worst = 0.0
     for k in range(ticks):
@@ -36,6 +38,9 @@ def _compare_ticks(sc, seed, ticks, tol=1e-6):
         for ref, got in pairs:
             worst = max(worst, float(np.max(np.abs(ref - got))))
         assert worst <= tol, f"tick {k}: max difference {worst}"
+        # ||M|| of (17) on each robot's view: the same matrix, so the same bits
+        m_world = [nd.core._m_value for nd in w.nodes]
+        assert m_world == b.m_norm.tolist(), f"tick {k}: ||M|| {m_world} against {b.m_norm.tolist()}"
         # g_i itself goes through math.hypot (Python's) here and libm's hypot there
         np.testing.assert_allclose([o.g for o in outs], b.g, rtol=1e-12, atol=tol)
         informed = b.informed
@@ -92,6 +97,29 @@ def test_matches_world_with_loss_latency_timeouts_and_unsorted_ids():
 def test_matches_world_on_a_grid_team():
     sc = grid_team(short_case1("particle_filter.particles=200"), 12, spacing=1.5)
     _compare_ticks(sc, seed=2, ticks=150)
+
+
+def test_matches_world_when_a_link_inside_a_view_flips():
+    """Robots 2 and 3 sit 3 m from robot 1, 4.97 m from each other, and their formation
+    offsets open the angle: the link 2-3 breaks while both stay linked to robot 1. Robot 1's
+    ||M|| of (17) must follow that flip of a pair in its view (which the batch world
+    re-evaluates only once the view's positions have moved by their slack)."""
+    import math
+
+    base = short_case1("particle_filter.particles=200")
+    a0, a1 = math.radians(55.5), math.radians(60.0)
+    robots = [RobotSection(id=1, position=(10.0, 10.0), offset=(0.0, 0.0))]
+    for sign, rid in ((1, 2), (-1, 3)):
+        robots.append(RobotSection(id=rid, position=(10.0 + 3 * math.cos(a0), 10.0 + sign * 3 * math.sin(a0)),
+                                   offset=(3 * math.cos(a1), sign * 3 * math.sin(a1))))
+    sc = dataclasses.replace(base, robots=robots)
+    worlds = []
+    ticks = 1500
+    _compare_ticks(sc, seed=4, ticks=ticks, out=worlds)
+    b = worlds[0]
+    d23 = float(np.hypot(*(b.rpos[0, 1] - b.rpos[0, 2])))
+    assert d23 > 5.0  # as robot 1 last heard them, 2 and 3 are out of each other's range
+    assert b.m_computed >= 2  # robot 1's view took a second pattern
 
 
 def test_statistics_agree_with_world_over_seeds():
