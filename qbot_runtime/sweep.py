@@ -258,6 +258,15 @@ def _run_task(scenario: Scenario, seed: int) -> dict:
             "samples": [int(v) for v in r.samples], "wall_s": float(r.wall_s)}
 
 
+def _run_task_one_thread(scenario: Scenario, seed: int) -> dict:
+    """_run_task on a cluster worker: the worker's threads run tasks side by side, so each
+    simulation keeps to one thread (the batch world would otherwise use every core)."""
+    from .cli import _one_thread_per_job
+
+    _one_thread_per_job()
+    return _run_task(scenario, seed)
+
+
 def _inline(tasks: list[_Task]) -> Iterator[tuple[_Task, dict]]:
     for t in tasks:
         yield t, _run_task(t.scenario, t.seed)
@@ -299,7 +308,7 @@ def _dask(tasks: list[_Task], scheduler) -> Iterator[tuple[_Task, dict]]:
     try:
         by_key = {}
         for t in tasks:
-            fut = client.submit(_run_task, t.scenario, t.seed, pure=False)
+            fut = client.submit(_run_task_one_thread, t.scenario, t.seed, pure=False)
             by_key[fut.key] = t
             futures.append(fut)
         for fut in as_completed(futures, loop=client.loop):
