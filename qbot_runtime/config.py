@@ -74,7 +74,8 @@ class FieldSection:
     log_base: Literal["e", "10"] = key("e", "base of 'log': 'e' (MATLAB's log, our reading) or '10'")
     noise_variance: float = key(5.0, "R of the field's noise term sqrt(R) x rand: 5 in (33), 8 in (34), 0 in (38)", (non_negative, "must be >= 0"))
     noise: Literal["uniform", "gaussian", "none"] = key("uniform", "'rand' of (33): uniform on [0,1] (paper), zero-mean unit gaussian, or none")
-    min_distance: float = key(0.01, "distances below this (m) are clamped so log stays finite", (positive, "must be > 0"))
+    min_distance: float = key(0.01, "distances below this (m) are clamped so log stays finite",
+                              (lambda v: math.isfinite(v) and v >= 1e-6, "must be finite and at least 1e-6 m (a squared distance must stay a normal number)"))
 
 
 @dataclass(frozen=True)

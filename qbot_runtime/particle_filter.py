@@ -80,6 +80,17 @@ class ParticleFilter:
         self.skipped = 0
         self.reset()
 
+    def __getstate__(self) -> dict:
+        # the draw addresses point into this filter's generator: a copy (copy.deepcopy,
+        # pickle) takes them anew from its own generator in __setstate__
+        state = self.__dict__.copy()
+        state["_draw"] = None
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._draw = generator_addresses(self.rng) if self.use_numba else None
+
     @property
     def particles(self) -> np.ndarray:
         """The cloud as an (N, 2) view."""

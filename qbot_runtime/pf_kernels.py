@@ -75,7 +75,7 @@ if HAVE_NUMBA:
             dx = px[m] - x
             dy = py[m] - y
             d2 = dx * dx + dy * dy
-            d2 = d2 if d2 > min_d2 else min_d2
+            d2 = min_d2 if d2 < min_d2 else d2  # a NaN particle stays NaN: degenerate, as numpy's
             r = reading - (offset - half_slope * vlog(d2) + noise[m] * scale)
             log_w[m] = log_w[m] - r * r * inv2r
         full = N - N % 4

@@ -260,7 +260,8 @@ def _run_task(scenario: Scenario, seed: int) -> dict:
 
 def _run_task_one_thread(scenario: Scenario, seed: int) -> dict:
     """_run_task on a cluster worker: the worker's threads run tasks side by side, so each
-    simulation keeps to one thread (the batch world would otherwise use every core)."""
+    simulation keeps to one thread (the batch world would otherwise use every core); the
+    default is set for the worker thread running the task only."""
     from .cli import _one_thread_per_job
 
     _one_thread_per_job()

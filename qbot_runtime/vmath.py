@@ -20,8 +20,8 @@ Both are within 2 ulp of the correctly rounded result over their domains (a test
 them against numpy on 10^6 points); they use no tables and need no fast-math flag beyond
 fused multiply-adds, so a loop gives the same bits wherever they are inlined. ``log``'s
 domain is positive, finite, normal x (the filter's squared distances are clamped to at
-least d_min^2); ``exp_weight`` is only called with a finite peak subtracted (it gives 0 for
-NaN).
+least d_min^2; NaN gives NaN, 0 or inf give finite nonsense); ``exp_weight`` is only
+called with a finite peak subtracted (it gives 0 for NaN).
 
 Draws: :func:`next_double` calls a numpy bit generator's own ``next_double`` through the
 addresses of its public ``ctypes`` interface, so a compiled loop draws exactly the numbers
@@ -124,7 +124,8 @@ def vlog(x):
     p = p * z + _A3
     s2 = s + s
     kf = float(k)
-    return kf * LN2_HI + ((s2 * (z * p) + kf * LN2_LO) + s2)
+    res = kf * LN2_HI + ((s2 * (z * p) + kf * LN2_LO) + s2)
+    return res if x == x else x  # NaN stays NaN
 
 
 @numba.njit(inline="always")

@@ -22,9 +22,9 @@ Phases (``RobotCore.step`` order)::
     relate    linked sets, fusion (15), virtual leader (32), (8), view-change flags
     act       trigger (16)-(17), broadcast, (35), torques (5)-(7), range mask, dynamics (1)
 
-Transcendental functions of the particle filter (``log``, ``exp``) stay numpy ufuncs on the
-(n, N) block, as in :mod:`qbot_runtime.pf_kernels` (numpy's SIMD versions are several
-times faster than libm's scalar calls and give the same numbers row by row).
+The particle filters are :func:`qbot_runtime.pf_kernels.weigh_row`, the very row code of
+World's filters (with :mod:`qbot_runtime.vmath`'s vectorised ``log`` and ``exp``), one row
+per robot, shared over threads by :mod:`.row_threads` (``pf_work``, ``pf_serve``).
 """
 
 from __future__ import annotations

@@ -69,6 +69,7 @@ can fall back to World.
 from __future__ import annotations
 
 import math
+import threading
 import time
 
 import numpy as np
@@ -92,18 +93,19 @@ _RATE_EPS = 1e-9
 _SENSOR_BLOCK = 1024  #: sensor noise is drawn this many ticks ahead (a generator used only by it)
 
 
-_default_threads: int | None = None
+_defaults = threading.local()
 
 
 def set_default_threads(threads: int | None) -> None:
-    """Threads of every BatchWorld made without ``threads=`` in this process (None: all cores).
+    """Threads of every BatchWorld this thread makes without ``threads=`` (None: all cores).
 
-    Process pools running one simulation per job set 1, so jobs do not fight over cores.
+    Process pools and cluster workers running one simulation per job set 1, so jobs do not
+    fight over cores. The setting is per thread: a cluster worker's threads each set theirs,
+    and a client process running an in-process cluster keeps its own.
     """
-    global _default_threads
     if threads is not None and (isinstance(threads, bool) or not isinstance(threads, int) or threads < 1):
         raise ValueError(f"threads must be an integer >= 1 or None, got {threads!r}")
-    _default_threads = threads
+    _defaults.threads = threads
 
 
 def _unsupported(sc: Scenario) -> tuple[str, str] | None:
@@ -166,7 +168,7 @@ class BatchWorld:
         self.seed = seed
         self.noise_streams = noise_streams
         if threads is None:
-            threads = _default_threads if _default_threads is not None else min(n_cores(), len(sc.robots))
+            threads = getattr(_defaults, "threads", None) or min(n_cores(), len(sc.robots))
         self.threads = threads
         n = self.n = len(sc.robots)
         N = self.N = sc.particle_filter.particles
@@ -255,7 +257,8 @@ class BatchWorld:
             self.P, self.hand, self.noise, bool(self._draw_in_kernel), self._draw_fn, self._draw_state,
             float(self._noise_scale), self._readings, self._active, float(mdl.offset),
             float(mdl._half_slope), float(mdl._min_d2), 0.5 / self.R, self.log_w, self.weights,
-            float(self._ess_min), self._sums, self.estimate, self._code), self.threads)
+            float(self._ess_min), self._sums, self.estimate, self._code), self.threads, rows=n)
+        self.threads = self._rows.threads
 
         # neighbour tables: receiver r x sender s
         self.have = np.zeros((n, n), bool)

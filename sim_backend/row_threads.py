@@ -18,7 +18,8 @@ atomic operations::
 
     ctrl[CLAIMS]   rows of this tick taken from the front (the caller) and from the back
                    (helpers), two 32-bit counts in one word; ctrl[DONE] rows finished
-    ctrl[ASLEEP]   a helper stopped spinning and sleeps on its Event; ctrl[STOP] leave
+    ctrl[ASLEEP]   how many helpers stopped spinning to sleep on their Events
+    ctrl[STOP]     leave; ctrl[IDLE] empty polls before a helper sleeps (~1 ms, measured)
 
 The caller posts a tick, works on rows itself (``work``), and spins until every row of the
 tick is done (at most one row's time, a few us). A helper claims rows while there are any,
@@ -38,6 +39,7 @@ from __future__ import annotations
 import os
 import platform
 import threading
+import time
 import weakref
 from collections.abc import Callable
 
@@ -48,9 +50,9 @@ from numba import types
 from numba.core import cgutils
 from numba.extending import intrinsic
 
-CLAIMS, DONE, ASLEEP, STOP = range(4)
-#: empty polls of the control array before a helper goes to sleep (about 1 ms here)
-IDLE_POLLS = 200_000
+CLAIMS, DONE, ASLEEP, STOP, IDLE = range(5)
+#: how long a helper spins without work before it sleeps on its Event
+IDLE_SECONDS = 0.001
 
 
 def _pointer(context, builder, signature, args):
@@ -149,13 +151,13 @@ def work_claim(ctrl, n):
 @numba.njit(inline="always")
 def wait_done(ctrl, n):
     """Spin until every row of the posted tick is done (helpers finish their last row)."""
-    while atomic_load(ctrl, DONE) < n:
+    while atomic_load(ctrl, DONE) < n and not atomic_load(ctrl, STOP):
         cpu_relax()
 
 
 @numba.njit(inline="always")
 def serve_claim(ctrl, n):
-    """A helper's next row: spins for work; -1 to stop or, after IDLE_POLLS, to sleep."""
+    """A helper's next row: spins for work; -1 to stop or, after ctrl[IDLE] polls, to sleep."""
     idle = 0
     while True:
         if atomic_load(ctrl, STOP):
@@ -165,11 +167,11 @@ def serve_claim(ctrl, n):
             return row
         cpu_relax()
         idle += 1
-        if idle >= IDLE_POLLS:
-            atomic_store(ctrl, ASLEEP, 1)  # announce, then look once more: no lost wake-up
+        if idle >= atomic_load(ctrl, IDLE):
+            atomic_add(ctrl, ASLEEP, 1)  # announce, then look once more: no lost wake-up
             row = _try_claim(ctrl, n, True)
             if row >= 0:
-                atomic_store(ctrl, ASLEEP, 0)
+                atomic_add(ctrl, ASLEEP, -1)
                 return row
             return -1
 
@@ -184,7 +186,36 @@ def post(ctrl):
 
 @numba.njit(nogil=True, cache=True)
 def _awake(ctrl):
-    atomic_store(ctrl, ASLEEP, 0)
+    atomic_add(ctrl, ASLEEP, -1)
+
+
+@numba.njit(nogil=True, cache=True)
+def _polls(ctrl, count):
+    """``count`` empty polls, as a spinning helper makes them (to time them)."""
+    seen = 0
+    for _ in range(count):
+        seen += atomic_load(ctrl, STOP)
+        cpu_relax()
+    return seen
+
+
+_idle_polls: int | None = None
+
+
+def idle_polls() -> int:
+    """Polls in IDLE_SECONDS on this machine (``pause`` takes 10 to 140 cycles by CPU model)."""
+    global _idle_polls
+    if _idle_polls is None:
+        ctrl = np.zeros(8, np.int64)
+        _polls(ctrl, 10)
+        count, took = 1000, 0.0
+        while took < 0.002 and count < 1 << 30:
+            count *= 4
+            t0 = time.perf_counter()
+            _polls(ctrl, count)
+            took = time.perf_counter() - t0
+        _idle_polls = max(1000, int(count * IDLE_SECONDS / took))
+    return _idle_polls
 
 
 @numba.njit(nogil=True, cache=True)
@@ -203,7 +234,7 @@ def available_cores() -> int:
 def _help(ctrl: np.ndarray, go: threading.Event, serve: Callable, args: tuple, errors: list) -> None:
     try:
         while not ctrl[STOP]:
-            serve(ctrl, *args)  # returns to stop, or to sleep after ~1 ms without work
+            serve(ctrl, *args)  # returns to stop, or to sleep (counted in ASLEEP) when idle
             if ctrl[STOP]:
                 return
             go.wait()
@@ -211,11 +242,13 @@ def _help(ctrl: np.ndarray, go: threading.Event, serve: Callable, args: tuple, e
             _awake(ctrl)
     except BaseException as exc:  # pragma: no cover - the kernels do not raise
         errors.append(exc)
-        _stop(ctrl)
+        _stop(ctrl)  # the caller stops waiting for rows this helper held
 
 
-def _shutdown(ctrl: np.ndarray, go: list[threading.Event], helpers: list[threading.Thread]) -> None:
+def _shutdown(ctrl: np.ndarray, go: list[threading.Event], helpers: list[threading.Thread], pid: int) -> None:
     _stop(ctrl)
+    if os.getpid() != pid:  # a forked child: the helpers (and their Events' waiters) stayed behind
+        return
     for ev in go:
         ev.set()
     for h in helpers:
@@ -236,18 +269,26 @@ class RowThreads:
         the arguments after ``ctrl``.
     threads
         threads to use, the caller's own included (1: no helper, the caller does every row).
+    rows
+        the number of rows, if known: no more threads than rows are started.
 
     The helpers stop on :meth:`close`, on leaving a ``with`` block, or when the object is
     garbage-collected. While ticks keep coming a helper spins between them (a busy core);
     give ``threads=1`` where cores are shared with other work, e.g. one process per job.
+    A process forked while helpers run gets none (the caller then does every row, and
+    Python 3.12+ warns about forking a multi-threaded process).
     """
 
-    def __init__(self, serve: Callable, work: Callable, args: tuple, threads: int = 1):
+    def __init__(self, serve: Callable, work: Callable, args: tuple, threads: int = 1, rows: int | None = None):
         if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
             raise ValueError(f"threads must be an integer >= 1, got {threads!r}")
+        if rows is not None:
+            threads = max(1, min(threads, rows))
         self.threads = threads
+        self._pid = os.getpid()
         self.ctrl = np.zeros(8, np.int64)
         self.ctrl[CLAIMS] = 1 << 62  # no tick posted: nothing to claim
+        self.ctrl[IDLE] = idle_polls() if threads > 1 else 0
         self._work, self._args = work, args
         self._errors: list[BaseException] = []
         self._go = [threading.Event() for _ in range(threads - 1)]
@@ -255,7 +296,7 @@ class RowThreads:
                                     name=f"rows-{k + 1}", daemon=True) for k, go in enumerate(self._go)]
         for h in helpers:
             h.start()
-        self._finalizer = weakref.finalize(self, _shutdown, self.ctrl, self._go, helpers)
+        self._finalizer = weakref.finalize(self, _shutdown, self.ctrl, self._go, helpers, self._pid)
 
     def run(self) -> None:
         """One tick: post it, work on its rows, return when all are done."""
@@ -263,10 +304,12 @@ class RowThreads:
             raise self._errors[0]
         if self.ctrl[STOP]:
             raise RuntimeError("RowThreads is closed")
-        if post(self.ctrl):
-            for go in self._go:
+        if post(self.ctrl) and os.getpid() == self._pid:  # a forked child has no helpers: it
+            for go in self._go:                            # does every row itself
                 go.set()
         self._work(self.ctrl, *self._args)
+        if self._errors:  # pragma: no cover - the kernels do not raise
+            raise self._errors[0]
 
     def close(self) -> None:
         """Stop the helper threads (idempotent)."""

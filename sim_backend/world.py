@@ -208,7 +208,7 @@ def run_once(scenario: Scenario, seed: int, progress=None, log_dir=None) -> RunR
     """
     from qbot_runtime.errors import ConfigError
 
-    from .batch_world import BatchWorld, supports
+    from .batch_world import run_batch, supports
 
     backend = scenario.sim.backend
     if backend != "world":
@@ -219,5 +219,5 @@ def run_once(scenario: Scenario, seed: int, progress=None, log_dir=None) -> RunR
             raise ConfigError("sim.backend 'batch' writes no trial logs; use 'world' or 'auto' with --log",
                               key="sim.backend")
         if ok and log_dir is None:
-            return BatchWorld(scenario, seed).run(progress)
+            return run_batch(scenario, seed, progress)  # its helper threads stop at the end
     return World(scenario, seed, log_dir).run(progress)

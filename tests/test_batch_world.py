@@ -122,6 +122,21 @@ def test_matches_world_when_a_link_inside_a_view_flips():
     assert b.m_computed >= 2  # robot 1's view took a second pattern
 
 
+def test_matches_world_when_a_robot_joins_a_view_and_its_links_then_change():
+    """Robots 1 and 2 are linked, robot 3 drives into range and on towards robot 2: the
+    join must spend the view's slack budget (a one-member view has none to compare), so
+    the link 2-3 that closes later is seen in robot 1's ||M||."""
+    base = short_case1("particle_filter.particles=200", "leader.step=0.000000001", "trigger.heartbeat=0.02")
+    robots = [RobotSection(id=1, position=(10.0, 10.0), velocity=(0.0, 0.0), offset=(0.0, 0.0)),
+              RobotSection(id=2, position=(13.0, 10.0), velocity=(0.0, 0.0), offset=(3.0, 0.0)),
+              RobotSection(id=3, position=(11.0, 15.3), velocity=(0.0, -0.4), offset=(1.0, 3.0))]
+    sc = dataclasses.replace(base, robots=robots, leader=dataclasses.replace(base.leader, informed=[2]))
+    worlds = []
+    _compare_ticks(sc, seed=1, ticks=1500, out=worlds)
+    b = worlds[0]
+    assert b.linked[0, 2] and b.view_adj[0, 1, 2]  # 3 joined robot 1's view, and 2-3 linked
+
+
 def test_statistics_agree_with_world_over_seeds():
     """Batch noise streams make other samples of the same process: over 8 seeds of a
     shortened case 1 (4 s, N = 2000) the mean fre_i agree within 1 percentage point and the

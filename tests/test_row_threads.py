@@ -91,3 +91,40 @@ def test_batch_world_numbers_do_not_depend_on_threads():
     for name in ("body", "fused", "le_t"):
         np.testing.assert_array_equal(getattr(one, name), getattr(two, name))
     assert one.events == two.events and one.counters == two.counters
+
+
+def _helpers_waiting(rt) -> int:
+    """How many of rt's helper threads are blocked in Event.wait right now."""
+    import sys
+
+    frames = sys._current_frames()
+    waiting = 0
+    for th in threading.enumerate():
+        if not th.name.startswith("rows-") or th.ident not in frames:
+            continue
+        f = frames[th.ident]
+        while f is not None:
+            if f.f_code.co_name == "wait" and f.f_code.co_filename.endswith("threading.py"):
+                waiting += 1
+                break
+            f = f.f_back
+    return waiting
+
+
+def test_a_sleeping_helper_is_always_counted_so_a_post_wakes_it():
+    """With several helpers, one may sleep while another spins on: every helper blocked on
+    its Event must be counted in ASLEEP, or posts stop waking it and its share is lost for
+    as long as ticks keep coming (found with 3 threads: a shared flag was cleared by the
+    other helper)."""
+    from sim_backend.row_threads import ASLEEP
+
+    rng = np.random.default_rng(0)
+    hits, who, tick = np.zeros(48, np.int64), np.full(48, -1), np.zeros(1)
+    with RowThreads(_serve, _work, (tick, hits, who), 3) as rt:
+        for k in range(400):
+            rt.run()
+            if rng.random() < 0.15:
+                time.sleep(float(rng.uniform(0.0005, 0.004)))  # around the ~1 ms spin
+            waiting = _helpers_waiting(rt)
+            assert waiting <= rt.ctrl[ASLEEP], f"tick {k}: {waiting} helpers wait, {rt.ctrl[ASLEEP]} counted"
+        assert np.all(hits == 400)

@@ -143,3 +143,27 @@ def test_compiled_and_numpy_kernels_agree_over_many_updates():
     assert a.resamples == b.resamples > 0
     np.testing.assert_allclose(a.particles, b.particles, rtol=0, atol=1e-9)
     np.testing.assert_allclose(a.estimate, b.estimate, rtol=0, atol=1e-9)
+
+
+def test_a_copied_filter_draws_from_its_own_generator():
+    """The compiled kernel draws through the generator's addresses: a deep copy must use the
+    copy's generator, leaving the original's state alone."""
+    import copy
+
+    a = _pf(seed=21)
+    b = copy.deepcopy(a)
+    state = a.rng.bit_generator.state
+    b.update(np.array([5.0, 5.0]), -71.0)
+    assert a.rng.bit_generator.state == state
+    a.update(np.array([5.0, 5.0]), -71.0)
+    np.testing.assert_array_equal(a.particles, b.particles)
+    np.testing.assert_array_equal(a.estimate, b.estimate)
+
+
+def test_a_nan_particle_makes_the_update_degenerate_in_both_kernels():
+    for use in (True, False):
+        pf = _pf(seed=3, use_numba=use)
+        pf.particles[7] = (math.nan, 1.0)
+        pf.update(np.array([5.0, 5.0]), -71.0)
+        assert pf.reinitialisations == 1, use
+        assert np.all(np.isfinite(pf.particles))
