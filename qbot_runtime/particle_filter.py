@@ -28,7 +28,7 @@ import math
 import numpy as np
 
 from .config import ArenaSection, ParticleFilterSection
-from .pf_kernels import HAVE_NUMBA, gather, jitter, update_in_place
+from .pf_kernels import HAVE_NUMBA, gather, jitter, resample_systematic, update_in_place
 from .resampling import RESAMPLERS
 from .signal_model import SignalModel, draw_noise
 
@@ -138,8 +138,11 @@ class ParticleFilter:
         return True
 
     def _resample_and_roughen(self) -> None:
-        idx = self._resample(self.weights, self.rng)
-        ext = gather(self._p, idx, self._p_next, self.use_numba)  # the resampled cloud
+        if self.cfg.resampler == "systematic":  # indexes and gather in one compiled pass
+            ext = resample_systematic(self.weights, self.rng, self._p, self._p_next, self.use_numba)
+        else:
+            idx = self._resample(self.weights, self.rng)
+            ext = gather(self._p, idx, self._p_next, self.use_numba)  # the resampled cloud
         self._p, self._p_next = self._p_next, self._p
         self.log_w.fill(0.0)
         self.weights.fill(1.0 / self.n)

@@ -159,6 +159,47 @@ def _gather(src, idx, dst):
 
 
 @_jit
+def _systematic_gather(weights, u, src, dst):
+    """resampling.systematic's indexes for offset ``u``, gathered: dst[:, k] = src[:, idx[k]].
+
+    The same arithmetic as the numpy form: cumulative sums in order, positions (u + k) / N
+    scaled by the total, a linear merge clipped to N - 1; returns the extent of each row.
+    """
+    n = weights.shape[0]
+    total = 0.0
+    for j in range(n):
+        total += weights[j]
+    lo0 = lo1 = math.inf
+    hi0 = hi1 = -math.inf
+    j = 0
+    c = weights[0]
+    for k in range(n):
+        p = (u + k) / n * total
+        while j < n - 1 and c <= p:
+            j += 1
+            c += weights[j]
+        a = src[0, j]
+        b = src[1, j]
+        dst[0, k] = a
+        dst[1, k] = b
+        lo0 = min(lo0, a)
+        hi0 = max(hi0, a)
+        lo1 = min(lo1, b)
+        hi1 = max(hi1, b)
+    return hi0 - lo0, hi1 - lo1
+
+
+def resample_systematic(weights, rng, src, dst, use_numba: bool = True) -> tuple[float, float]:
+    """Systematic resampling of the cloud ``src`` into ``dst`` (one uniform draw from ``rng``,
+    as :func:`qbot_runtime.resampling.systematic`); returns the extent per axis."""
+    if use_numba and HAVE_NUMBA:
+        return _systematic_gather(weights, rng.random(), src, dst)
+    from .resampling import systematic
+
+    return gather(src, systematic(weights, rng), dst, use_numba)
+
+
+@_jit
 def _jitter(p, z, s0, s1, x0, x1, y0, y1):
     """p[:, m] += z[m] * (s0, s1), clipped to the box: the roughening step, in place."""
     for m in range(p.shape[1]):

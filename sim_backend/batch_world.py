@@ -78,7 +78,7 @@ from qbot_runtime.config import Scenario
 from qbot_runtime.errors import ConfigError
 from qbot_runtime.event_trigger import communication_frequency
 from qbot_runtime.graph import leader_matrix, spectral_norm
-from qbot_runtime.pf_kernels import gather, jitter
+from qbot_runtime.pf_kernels import gather, jitter, resample_systematic
 from qbot_runtime.resampling import RESAMPLERS
 from qbot_runtime.signal_model import SignalModel
 from qbot_runtime.vmath import generator_addresses
@@ -340,9 +340,11 @@ class BatchWorld:
         rng = self.pf_rngs[i]
         w = self.weights[i]
         w *= 1.0 / total  # (13)
-        idx = self._resample(w, rng)
         p = self.P[i]
-        ext = gather(p, idx, self._cloud)  # the resampled cloud, and its extent per axis
+        if pfc.resampler == "systematic":
+            ext = resample_systematic(w, rng, p, self._cloud)
+        else:
+            ext = gather(p, self._resample(w, rng), self._cloud)  # the resampled cloud, its extent
         p[:] = self._cloud
         self.log_w[i].fill(0.0)
         self.pf_resamples[i] += 1

@@ -167,3 +167,23 @@ def test_a_nan_particle_makes_the_update_degenerate_in_both_kernels():
         pf.update(np.array([5.0, 5.0]), -71.0)
         assert pf.reinitialisations == 1, use
         assert np.all(np.isfinite(pf.particles))
+
+
+@pytest.mark.parametrize("n", [1, 2, 17, 1000])
+def test_fused_systematic_resampling_is_systematic_then_gather(n):
+    """Indexes and gather in one compiled pass: the same cloud, extent and draw as
+    resampling.systematic followed by a gather."""
+    from qbot_runtime.pf_kernels import gather, resample_systematic
+    from qbot_runtime.resampling import systematic
+
+    for seed in range(10):
+        rng = np.random.default_rng(seed)
+        w = rng.random(n) ** 8  # uneven weights: many particles never chosen
+        w /= w.sum()
+        src = rng.uniform(0.0, 30.0, (2, n))
+        a, b = np.empty((2, n)), np.empty((2, n))
+        r1, r2 = np.random.default_rng(seed + 50), np.random.default_rng(seed + 50)
+        ext = resample_systematic(w, r1, src, a)
+        assert ext == gather(src, systematic(w, r2), b)
+        np.testing.assert_array_equal(a, b)
+        assert r1.random() == r2.random()  # one draw each
