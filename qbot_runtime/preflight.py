@@ -56,6 +56,21 @@ def _probe(kind: str, dev, rc: RobotConfig, wait_s: float) -> dict:
     return seen
 
 
+def _release(kind: str, dev) -> str:
+    """Stop a base and close any device; what went wrong, or "" (never raises a QbotError)."""
+    problems = []
+    if kind == "base":
+        try:
+            dev.stop()
+        except (QbotError, OSError) as exc:
+            problems.append(f"stop failed: {exc}")
+    try:
+        dev.close()
+    except (QbotError, OSError) as exc:
+        problems.append(f"close failed: {exc}")
+    return "; ".join(problems)
+
+
 def run_preflight(rc: RobotConfig, wait_s: float = 2.0) -> list[DeviceReport]:
     reports = []
     context = {"radio": {}, "mocap": {}, "sensor": {}, "base": {"robot_model": rc.scenario.robot_model}}
@@ -82,11 +97,11 @@ def run_preflight(rc: RobotConfig, wait_s: float = 2.0) -> list[DeviceReport]:
         except QbotError as exc:
             reports.append(DeviceReport(kind, url, False, error=str(exc)))
         finally:
-            try:
-                if kind == "base":
-                    dev.stop()
-            finally:
-                dev.close()
+            problem = _release(kind, dev)
+        if problem:  # the device could not be stopped or closed: the check fails, the rest go on
+            last = reports[-1]
+            error = "; ".join(e for e in (last.error, problem) if e)
+            reports[-1] = DeviceReport(kind, url, False, last.info, error)
     key_file = rc.file.security.key_file
     if key_file:
         from .mavlink_codec import load_key

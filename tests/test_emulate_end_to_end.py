@@ -69,6 +69,46 @@ def _edited(path, tmp_path, **devices):
     return new
 
 
+class _BaseThatCannotStop:
+    """A base whose link died after its last feedback: stop() and close() fail."""
+
+    closed = []
+
+    @classmethod
+    def from_url(cls, url, **context):
+        return cls()
+
+    def wheel_speeds(self):
+        from qbot_runtime.ports import WheelSpeeds
+
+        return WheelSpeeds(time.monotonic(), 0.0, 0.0)
+
+    def info(self):
+        return {"model": "test base"}
+
+    def stop(self):
+        from qbot_runtime.errors import DeviceIOError
+
+        raise DeviceIOError("the serial link is gone")
+
+    def close(self):
+        type(self).closed.append(True)
+        raise OSError(5, "Input/output error")
+
+
+def test_preflight_reports_a_base_that_cannot_be_stopped_and_goes_on(emulation, tmp_path, monkeypatch):
+    from qbot_runtime import device_url
+
+    monkeypatch.setitem(device_url.SCHEMES["base"], "stuck", f"{__name__}:_BaseThatCannotStop")
+    bad = _edited(emulation.robot_files[1], tmp_path, base="stuck:///dev/null")
+    reports = run_preflight(load_robot_config(bad), wait_s=0.5)
+    assert [r.kind for r in reports] == ["radio", "mocap", "sensor", "base", "key"]
+    base = reports[3]
+    assert not base.ok and "stop failed: the serial link is gone" in base.error and "close failed" in base.error
+    assert _BaseThatCannotStop.closed == [True]  # close was tried after stop failed
+    assert reports[4].ok  # the checks after the base still ran
+
+
 def test_preflight_names_what_is_missing(emulation, tmp_path, capsys):
     path = emulation.robot_files[1]
     bad = _edited(path, tmp_path, sensor="serial-sensor:///dev/does-not-exist?baud=115200")
