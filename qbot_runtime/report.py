@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from collections import defaultdict
 from pathlib import Path
 from types import SimpleNamespace
@@ -94,9 +95,8 @@ def _trial_result(name: str, logs: list[dict]):
                            le_t=np.linalg.norm(fused - src, axis=2))
 
 
-def report(root: Path, json_path: Path | None = None, plot_dir: Path | None = None) -> int:
-    trials = find_trials(root)
-    per_trial = {name: [read_robot_log(p) for p in paths] for name, paths in trials.items()}
+def _table(per_trial: dict[str, list[dict]]):
+    """(ids, rows) of the per-robot mean (std) over the trials of one scenario."""
     ids = sorted({r["robot"] for logs in per_trial.values() for r in logs})
     fre = np.full((len(per_trial), len(ids)), np.nan)
     le = np.full_like(fre, np.nan)
@@ -104,26 +104,58 @@ def report(root: Path, json_path: Path | None = None, plot_dir: Path | None = No
         for r in logs:
             fre[i, ids.index(r["robot"])] = r["fre"]
             le[i, ids.index(r["robot"])] = r["le"]
-    rows = summarise(ids, fre, le)
-    sc = next(iter(per_trial.values()))[0]["scenario"]
+    return ids, summarise(ids, fre, le)
+
+
+def _by_scenario(per_trial: dict[str, list[dict]]) -> dict[str, dict[str, list[dict]]]:
+    """The trials grouped by the scenario their logs name (first seen first). A trial whose
+    robots ran different scenarios is split, each robot's log going with its scenario."""
+    groups: dict[str, dict[str, list[dict]]] = {}
+    for name, logs in per_trial.items():
+        for r in logs:
+            groups.setdefault(r["scenario"].name, {}).setdefault(name, []).append(r)
+    return groups
+
+
+def report(root: Path, json_path: Path | None = None, plot_dir: Path | None = None) -> int:
+    """Print the table of every scenario found under ``root``; JSON and plots on request.
+
+    Trials of different scenarios are never averaged together: each scenario gets its own
+    table (and, with several, its own plot folder ``plot_dir/<scenario>`` and entry in the
+    JSON's ``scenarios`` list; with one, the JSON has ``qbot sim --json``'s schema).
+    """
+    trials = find_trials(root)
+    per_trial = {name: [read_robot_log(p) for p in paths] for name, paths in trials.items()}
+    groups = _by_scenario(per_trial)
     cut = sum(not r["complete"] for logs in per_trial.values() for r in logs)
-    print(f"{root}: {len(per_trial)} trial(s), robots {ids}, scenario {sc.name}"
+    print(f"{root}: {len(per_trial)} trial(s), {len(groups)} scenario(s)"
           + (f"; {cut} log(s) were cut short (read up to their last complete chunk)" if cut else ""))
-    print(format_table(rows, sc.paper_table, sc.paper_table_name))
+    docs = []
+    for scenario_name, group in groups.items():
+        sc = next(iter(group.values()))[0]["scenario"]
+        sources = {tuple(r["scenario"].source) for logs in group.values() for r in logs}
+        ids, rows = _table(group)
+        print(f"\nscenario {scenario_name}: {len(group)} trial(s), robots {ids}")
+        if len(sources) > 1:
+            print(f"warning: the logs of {scenario_name} name {len(sources)} different source positions "
+                  f"{sorted(sources)}; each LE_i is against its own log's source")
+        print(format_table(rows, sc.paper_table, sc.paper_table_name))
+        docs.append({"runs": len(group), "seed": None,
+                     "robots": [{"id": r.id, "fre_mean": r.fre_mean, "fre_std": r.fre_std,
+                                 "le_mean": r.le_mean, "le_std": r.le_std} for r in rows],
+                     "wall_s": None, "scenario": scenario_name, "trials": list(group)})
+        if plot_dir is not None:
+            from .plots import plot_runs
+
+            results = [r for r in (_trial_result(n, logs) for n, logs in group.items()) if r is not None]
+            if results:
+                out = plot_dir if len(groups) == 1 else plot_dir / re.sub(r"[^A-Za-z0-9_.-]+", "_", scenario_name)
+                out.mkdir(parents=True, exist_ok=True)
+                for p in plot_runs(sc, results, out):
+                    print(f"wrote {p}")
     if json_path is not None:
-        doc = {"runs": len(per_trial), "seed": None,
-               "robots": [{"id": r.id, "fre_mean": r.fre_mean, "fre_std": r.fre_std, "le_mean": r.le_mean,
-                           "le_std": r.le_std} for r in rows],
-               "wall_s": None, "scenario": sc.name, "trials": list(per_trial)}
+        doc = docs[0] if len(docs) == 1 else {"scenarios": docs}
         json_path.parent.mkdir(parents=True, exist_ok=True)
         json_path.write_text(json.dumps(doc, indent=2) + "\n")
         print(f"wrote {json_path}")
-    if plot_dir is not None:
-        from .plots import plot_runs
-
-        results = [r for r in (_trial_result(n, logs) for n, logs in per_trial.items()) if r is not None]
-        if results:
-            plot_dir.mkdir(parents=True, exist_ok=True)
-            for p in plot_runs(sc, results, plot_dir):
-                print(f"wrote {p}")
     return 0

@@ -301,3 +301,24 @@ def test_sigterm_stops_the_base_flushes_the_log_and_closes(tmp_path):
         assert emu.world.bodies[1].wheel_targets == (0.0, 0.0)  # the base's last set-point: stop
     info = log_info(log)
     assert info["complete"] is True and info["channels"]["/summary"] == 1
+
+
+def test_report_keeps_the_trials_of_different_scenarios_apart(tmp_path, capsys):
+    """Logs of case 1 and case 2 under one folder: one table each, never one mean over both."""
+    import json
+    from pathlib import Path
+
+    configs = Path(__file__).resolve().parents[1] / "config"
+    for cfg in ("paper_case1", "paper_case2"):
+        assert main(["sim", str(configs / f"{cfg}.yaml"), "--runs", "2", "--set", "sim.duration=0.05",
+                     "--set", "particle_filter.particles=200", "--log", str(tmp_path / cfg), "--quiet"]) == 0
+    capsys.readouterr()
+    out_json = tmp_path / "report.json"
+    assert main(["report", str(tmp_path), "--json", str(out_json), "--plot", str(tmp_path / "plots")]) == 0
+    out = capsys.readouterr().out
+    assert "4 trial(s), 2 scenario(s)" in out
+    assert "scenario paper_case1: 2 trial(s)" in out and "scenario paper_case2: 2 trial(s)" in out
+    doc = json.loads(out_json.read_text())
+    assert [d["scenario"] for d in doc["scenarios"]] == ["paper_case1", "paper_case2"]
+    assert all(d["runs"] == 2 and len(d["robots"]) == 3 for d in doc["scenarios"])
+    assert sorted(p.name for p in (tmp_path / "plots").iterdir()) == ["paper_case1", "paper_case2"]
