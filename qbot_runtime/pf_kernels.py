@@ -20,10 +20,10 @@ generator's state, then one vectorised loop for the distances, (11) and (12) wit
 runs, with the same results to floating-point tolerance (a test checks both against the
 literal transcription of (11)-(14), and against each other).
 
-numba caches compiled kernels per source file: a kernel that inlines code from another
-module (the batch world inlines :func:`weigh_row`) is not recompiled when only that module
-changes. After editing this module or :mod:`qbot_runtime.vmath` in a working copy, delete
-the ``*.nbi``/``*.nbc`` files under ``__pycache__`` (an installed release has fresh ones).
+numba caches compiled kernels per source file, and a kernel that inlines code from another
+module is not recompiled when only that module changes: :mod:`qbot_runtime.jit_cache`
+drops this module's cache when :mod:`qbot_runtime.vmath` changed (and the batch world's
+when this module did).
 """
 
 from __future__ import annotations
@@ -32,8 +32,14 @@ import math
 
 import numpy as np
 
+from pathlib import Path
+
+from .jit_cache import invalidate_stale
+
 try:  # pragma: no cover - exercised by whichever is installed
     import numba
+
+    invalidate_stale(__file__, [str(Path(__file__).with_name("vmath.py"))])
 
     _jit = numba.njit(cache=True, fastmath=False, nogil=True)
     HAVE_NUMBA = True

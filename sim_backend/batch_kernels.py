@@ -37,8 +37,14 @@ import numba
 import numpy as np
 
 from qbot_runtime import pf_kernels as PK
+from qbot_runtime import vmath
+from qbot_runtime.jit_cache import invalidate_stale
 
+from . import row_threads
 from .row_threads import row_done, serve_claim, wait_done, work_claim
+
+# the filters' kernels inline code of these modules: recompile when one of them changed
+invalidate_stale(__file__, [PK.__file__, vmath.__file__, row_threads.__file__])
 
 _jit = numba.njit(cache=True, fastmath=False, nogil=True)
 

@@ -79,3 +79,29 @@ def test_compiled_draws_are_the_generators_own(bitgen):
     np.testing.assert_array_equal(a.standard_normal(7), b.standard_normal(7))
     _draws(fn, state, got[:5])
     np.testing.assert_array_equal(got[:5], b.random(5))
+
+
+def test_jit_cache_of_a_module_is_dropped_when_an_inlined_module_changes(tmp_path):
+    from qbot_runtime.jit_cache import invalidate_stale
+
+    mod, dep = tmp_path / "kernels.py", tmp_path / "inlined.py"
+    mod.write_text("x = 1\n")
+    dep.write_text("y = 1\n")
+    cache = tmp_path / "__pycache__"
+    cache.mkdir()
+
+    def cached(name="kernels"):
+        for ext in ("nbi", "nbc"):
+            (cache / f"{name}.f-3.py311.{ext}").write_text("old")
+
+    cached()
+    cached("other")  # another module's cache is not touched
+    assert invalidate_stale(str(mod), [str(dep)]) is True  # no stamp yet: drop what is there
+    assert not list(cache.glob("kernels.*.nb?")) and len(list(cache.glob("other.*"))) == 2
+    cached()
+    assert invalidate_stale(str(mod), [str(dep)]) is False  # unchanged: keep the cache
+    assert len(list(cache.glob("kernels.*.nb?"))) == 2
+    dep.write_text("y = 2\n")
+    assert invalidate_stale(str(mod), [str(dep)]) is True
+    assert not list(cache.glob("kernels.*.nb?"))
+    assert invalidate_stale(str(mod), [str(tmp_path / "missing.py")]) is False  # unreadable: no harm
