@@ -32,7 +32,14 @@ seconds (about 3.7 ms for an 84-byte Zigbee broadcast at 250 kb/s); frames from 
 wait for each other, so a flood is delayed. A module holds at most ``queue_limit`` frames
 waiting for or on the air; a request beyond that fails (after ``response_delay``) with 0x32
 (Zigbee resource error) or 0x02 (802.15.4 CCA failure), as a real module's buffers run out.
-The serial line itself is not paced at the baud rate.
+
+The serial line is paced at the baud rate too (``pace_serial``, on by default), 10 bits a
+byte (8N1), each way: the module takes bytes from the pty no faster than they would arrive
+over a UART, so a host that writes faster finds the pty's buffer filling and its writes
+blocking (what RTS/CTS flow control does to it), and a frame the module sends is written
+to the pty when its last byte would have arrived, one frame after the other. At 115200 baud
+an 84-byte broadcast takes 8.7 ms on the serial line against 3.7 ms on the air: for one
+module's own traffic the UART, not the air, is the narrower pipe.
 
 Baud rate
 ---------
@@ -276,12 +283,14 @@ class XBeeModuleEmulator:
         Processing time before an AT response or an immediate transmit failure is written, s.
         A module that answers in zero time races digi-xbee, which sometimes registers its
         response listener only after the answer has arrived and then waits 4 s.
+    pace_serial : bool
+        Pace the serial line at ``baud`` in both directions (see "Air time and queueing").
     """
 
     def __init__(self, air: XBeeAir, position: Callable[[], tuple[float, float]], address64: int,
                  baud: int = 115200, api_mode: int = 2, protocol: str = "zigbee", node_id: str = "qbot1", *,
                  address16: int | None = None, hardware_version: int = 0x2E41, firmware_version: int | None = None,
-                 max_payload: int | None = None, response_delay: float = 0.001):
+                 max_payload: int | None = None, response_delay: float = 0.001, pace_serial: bool = True):
         if protocol not in _PROTOCOLS:
             raise ValueError(f"protocol must be one of {_PROTOCOLS}, not {protocol!r}")
         if api_mode not in (1, 2):
@@ -292,6 +301,10 @@ class XBeeModuleEmulator:
         self.air, self.position, self.address64 = air, position, int(address64) & 0xFFFFFFFFFFFFFFFF
         self.baud, self.protocol, self.node_id = int(baud), protocol, node_id
         self.response_delay = float(response_delay)
+        self.pace_serial = bool(pace_serial)
+        self._byte_time = 10.0 / self.baud  #: one 8N1 byte on the line, s
+        self._rx_free_at = 0.0  #: when the bytes taken from the host so far have all arrived
+        self._tx_free_at = 0.0  #: when the module's last frame to the host has been sent
         self._speed = speed
         zigbee = protocol == "zigbee"
         if address16 is None:
@@ -421,13 +434,18 @@ class XBeeModuleEmulator:
                 ready, _, _ = select.select([self._master], [], [], 0.05)
                 if not ready:
                     continue
-                data = os.read(self._master, 4096)
+                data = os.read(self._master, self._read_size())
             except (BlockingIOError, InterruptedError):
                 continue
             except OSError:
                 break
             if not data:
                 continue
+            if self.pace_serial:  # the bytes arrive one byte time after another
+                self._rx_free_at = max(self.air.clock(), self._rx_free_at) + len(data) * self._byte_time
+                wait = self._rx_free_at - self.air.clock()
+                if wait > 0:
+                    time.sleep(wait)
             if not self._speed_matches():
                 self.counters.wrong_baud_bytes += len(data)
                 continue
@@ -438,8 +456,24 @@ class XBeeModuleEmulator:
                 except xf.FrameError:
                     self.counters.unsupported += 1
 
-    def _write(self, frame_data: bytes) -> bool:
+    def _read_size(self) -> int:
+        """Bytes to take from the pty at once: about 2 ms of line time when paced."""
+        if not self.pace_serial:
+            return 4096
+        return max(1, min(4096, int(0.002 / self._byte_time)))
+
+    def _write(self, frame_data: bytes, on_written: Callable[[], None] | None = None) -> None:
+        """Send a frame to the host; ``on_written`` once it is on the pty (not if it overflowed)."""
         raw = xf.build_frame(frame_data, self.api_mode)
+        if self.pace_serial:  # on the pty when its last byte would have arrived, in order
+            with self.air._cond:  # (re-entrant: the air's events run holding it)
+                now = self.air.clock()
+                self._tx_free_at = max(now, self._tx_free_at) + len(raw) * self._byte_time
+                self.air._schedule(self._tx_free_at, lambda: self._write_raw(raw, on_written))
+            return
+        self._write_raw(raw, on_written)
+
+    def _write_raw(self, raw: bytes, on_written: Callable[[], None] | None = None) -> bool:
         with self._write_lock:
             if self._closed:
                 return False
@@ -450,6 +484,8 @@ class XBeeModuleEmulator:
         if n < len(raw):  # the rest would have overflowed the receiver's UART buffer
             self.counters.write_overflow += 1
             return False
+        if on_written is not None:
+            on_written()
         return True
 
     def _handle(self, frame) -> None:
@@ -533,5 +569,7 @@ class XBeeModuleEmulator:
             fd = xf.rx64_packet(sender.address64, rssi, req.data, options)
         else:
             fd = xf.rx16_packet(sender.address16, rssi, req.data, options)
-        if self._write(fd):
-            self.counters.rx_delivered += 1
+        self._write(fd, self._delivered)
+
+    def _delivered(self) -> None:
+        self.counters.rx_delivered += 1

@@ -552,3 +552,56 @@ def test_digi_xbee_talks_to_the_emulator(lab):
         assert err.value.status == TransmitStatus.NETWORK_ACK_FAILURE
     finally:
         dev.close()
+
+
+def _raw_line(port, baud):
+    import serial
+
+    return serial.Serial(port, baudrate=baud, timeout=0.0)
+
+
+@pytest.mark.parametrize("pace", [True, False])
+def test_serial_line_is_paced_at_the_baud_rate(lab, pace):
+    """An AT query at 9600 baud: its frame and the answer cross a UART at 10 bits a byte, so
+    the answer cannot be back sooner than their bytes take (unpaced: about 1 ms)."""
+    air = lab.air()
+    m = lab.module(air, (0.0, 0.0), A1, baud=9600, node_id="a-rather-long-node-id", pace_serial=pace)
+    line = _raw_line(m.port, 9600)
+    try:
+        request = xf.build_frame(xf.at_command(1, "NI"), 2)
+        parser = xf.FrameParser(2)
+        t0 = time.monotonic()
+        line.write(request)
+        got = []
+        wait_for(lambda: got.extend(parser.feed(line.read(256))) or got, 5.0)
+        took = time.monotonic() - t0
+    finally:
+        line.close()
+    answer = xf.build_frame(got[0], 2)
+    assert xf.decode(got[0]).value == b"a-rather-long-node-id"
+    wire_time = (len(request) + len(answer)) * 10 / 9600  # 36 bytes: 37.5 ms
+    if pace:
+        assert took >= 0.95 * wire_time, (took, wire_time)
+    else:
+        assert took < 0.5 * wire_time, (took, wire_time)
+
+
+def test_a_flood_is_held_to_the_uart_rate(lab):
+    """Forty 84-byte broadcasts written at once at 115200 baud: the module takes them at
+    the UART's 11.5 kB/s (and the air would carry them in 40 x 3.7 ms), so the last
+    transmit status cannot come before ~0.38 s."""
+    air = lab.air(queue_limit=64)
+    a, b = lab.module(air, (0.0, 0.0), A1), lab.module(air, (1.0, 0.0), A2)
+    ra, rb = lab.radio(a), lab.radio(b)
+    n = 40
+    frame_bytes = len(xf.build_frame(xf.zigbee_transmit_request(1, bytes(84)), 2))
+    t0 = time.monotonic()
+    for i in range(n):
+        ra.send(bytes([i]) * 84)
+    c = ra.counters
+    assert wait_for(lambda: c.tx_ok + c.tx_failures == n)
+    took = time.monotonic() - t0
+    assert c.tx_ok == n
+    assert took >= 0.95 * n * frame_bytes * 10 / 115200, took
+    got = _collect(rb, n)
+    assert [p[0] for p, _ in got] == list(range(n))  # in order, none lost on the way
