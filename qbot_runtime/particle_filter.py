@@ -89,6 +89,7 @@ class ParticleFilter:
 
     def __setstate__(self, state: dict) -> None:
         self.__dict__.update(state)
+        self.use_numba = self.use_numba and HAVE_NUMBA  # unpickled where numba is missing
         self._draw = generator_addresses(self.rng) if self.use_numba else None
 
     @property

@@ -21,9 +21,9 @@ runs, with the same results to floating-point tolerance (a test checks both agai
 literal transcription of (11)-(14), and against each other).
 
 numba caches compiled kernels per source file, and a kernel that inlines code from another
-module is not recompiled when only that module changes: :mod:`qbot_runtime.jit_cache`
-drops this module's cache when :mod:`qbot_runtime.vmath` changed (and the batch world's
-when this module did).
+module would not be recompiled when only that module changes: :mod:`qbot_runtime.jit_cache`
+binds this module's cached kernels to :mod:`qbot_runtime.vmath`'s source (and the batch
+world's to this module's).
 """
 
 from __future__ import annotations
@@ -34,12 +34,10 @@ import numpy as np
 
 from pathlib import Path
 
-from .jit_cache import invalidate_stale
+from .jit_cache import bind_to_inlined
 
 try:  # pragma: no cover - exercised by whichever is installed
     import numba
-
-    invalidate_stale(__file__, [str(Path(__file__).with_name("vmath.py"))])
 
     _jit = numba.njit(cache=True, fastmath=False, nogil=True)
     HAVE_NUMBA = True
@@ -292,7 +290,12 @@ def warm_up() -> None:
         update_in_place(px, py, 0.5, 0.5, np.zeros(n), -70.0, -69.0, 0.98, 1e-4, 5.0,
                         np.zeros(n), np.empty(n), np.empty((2, n)), use)
         gather(src, np.arange(n), dst, use)
+        resample_systematic(np.full(n, 1.0 / n), np.random.default_rng(0), src, dst, use)
         jitter(dst, np.zeros((n, 2)), np.ones(2), np.zeros(2), np.ones(2), use)
     from .resampling import systematic
 
     systematic(np.full(n, 1.0 / n), np.random.default_rng(0))
+
+
+# the cached kernels above inline qbot_runtime.vmath: recompile when it changes
+bind_to_inlined(globals(), [Path(__file__).with_name("vmath.py")])

@@ -107,22 +107,64 @@ def _table(per_trial: dict[str, list[dict]]):
     return ids, summarise(ids, fre, le)
 
 
+def _flat(sc) -> dict:
+    """The scenario as {dotted key: value}, without sim.seed (trials of one experiment differ in it)."""
+    import dataclasses
+
+    out = {}
+
+    def walk(prefix, v):
+        if dataclasses.is_dataclass(v) and not isinstance(v, type):
+            for f in dataclasses.fields(v):
+                walk(f"{prefix}{f.name}.", getattr(v, f.name))
+        else:
+            out[prefix[:-1]] = json.dumps(v, default=str, sort_keys=True)
+
+    walk("", sc)
+    out.pop("sim.seed", None)
+    return out
+
+
 def _by_scenario(per_trial: dict[str, list[dict]]) -> dict[str, dict[str, list[dict]]]:
-    """The trials grouped by the scenario their logs name (first seen first). A trial whose
-    robots ran different scenarios is split, each robot's log going with its scenario."""
-    groups: dict[str, dict[str, list[dict]]] = {}
+    """The trials grouped by the scenario their logs hold (first seen first), seeds aside.
+
+    Scenarios of one name that differ in a setting are separate groups, labelled with the
+    settings that tell them apart; a trial whose robots ran different scenarios is split.
+    """
+    groups: dict[tuple, dict[str, list[dict]]] = {}
+    flats: dict[tuple, dict] = {}
     for name, logs in per_trial.items():
         for r in logs:
-            groups.setdefault(r["scenario"].name, {}).setdefault(name, []).append(r)
-    return groups
+            flat = _flat(r["scenario"])
+            key = (r["scenario"].name, tuple(sorted(flat.items())))
+            flats.setdefault(key, flat)
+            groups.setdefault(key, {}).setdefault(name, []).append(r)
+    labelled: dict[str, dict[str, list[dict]]] = {}
+    for key, group in groups.items():
+        same_name = [k for k in groups if k[0] == key[0]]
+        label = key[0]
+        if len(same_name) > 1:
+            differ = sorted(k for k in flats[key] if any(flats[o].get(k) != flats[key][k] for o in same_name))
+            shown = [f"{k}={json.loads(flats[key][k])}" for k in differ if k != "robots"][:4]
+            if "robots" in differ:
+                shown.append("robots differ")
+            label = f"{key[0]} [{', '.join(shown)}]"
+        labelled[label] = group
+    return labelled
+
+
+def _folder(index: int, label: str) -> str:
+    """A plot folder per scenario: its number first (labels may clean to the same text)."""
+    return f"{index}_" + (re.sub(r"[^A-Za-z0-9_.=-]+", "_", label).strip("._") or "scenario")
 
 
 def report(root: Path, json_path: Path | None = None, plot_dir: Path | None = None) -> int:
     """Print the table of every scenario found under ``root``; JSON and plots on request.
 
-    Trials of different scenarios are never averaged together: each scenario gets its own
-    table (and, with several, its own plot folder ``plot_dir/<scenario>`` and entry in the
-    JSON's ``scenarios`` list; with one, the JSON has ``qbot sim --json``'s schema).
+    Trials of different scenarios (any setting but the seed) are never averaged together:
+    each gets its own table (and, with several, its own plot folder ``plot_dir/<n>_<label>``
+    and entry in the JSON's ``scenarios`` list; with one, the JSON has ``qbot sim --json``'s
+    schema).
     """
     trials = find_trials(root)
     per_trial = {name: [read_robot_log(p) for p in paths] for name, paths in trials.items()}
@@ -133,12 +175,8 @@ def report(root: Path, json_path: Path | None = None, plot_dir: Path | None = No
     docs = []
     for scenario_name, group in groups.items():
         sc = next(iter(group.values()))[0]["scenario"]
-        sources = {tuple(r["scenario"].source) for logs in group.values() for r in logs}
         ids, rows = _table(group)
         print(f"\nscenario {scenario_name}: {len(group)} trial(s), robots {ids}")
-        if len(sources) > 1:
-            print(f"warning: the logs of {scenario_name} name {len(sources)} different source positions "
-                  f"{sorted(sources)}; each LE_i is against its own log's source")
         print(format_table(rows, sc.paper_table, sc.paper_table_name))
         docs.append({"runs": len(group), "seed": None,
                      "robots": [{"id": r.id, "fre_mean": r.fre_mean, "fre_std": r.fre_std,
@@ -149,7 +187,7 @@ def report(root: Path, json_path: Path | None = None, plot_dir: Path | None = No
 
             results = [r for r in (_trial_result(n, logs) for n, logs in group.items()) if r is not None]
             if results:
-                out = plot_dir if len(groups) == 1 else plot_dir / re.sub(r"[^A-Za-z0-9_.-]+", "_", scenario_name)
+                out = plot_dir if len(groups) == 1 else plot_dir / _folder(len(docs), scenario_name)
                 out.mkdir(parents=True, exist_ok=True)
                 for p in plot_runs(sc, results, out):
                     print(f"wrote {p}")

@@ -38,13 +38,10 @@ import numpy as np
 
 from qbot_runtime import pf_kernels as PK
 from qbot_runtime import vmath
-from qbot_runtime.jit_cache import invalidate_stale
+from qbot_runtime.jit_cache import bind_to_inlined
 
 from . import row_threads
 from .row_threads import row_done, serve_claim, wait_done, work_claim
-
-# the filters' kernels inline code of these modules: recompile when one of them changed
-invalidate_stale(__file__, [PK.__file__, vmath.__file__, row_threads.__file__])
 
 _jit = numba.njit(cache=True, fastmath=False, nogil=True)
 
@@ -674,3 +671,7 @@ def step_bodies(body, tau, prm):
         body[i, 1] += nu * math.sin(th) * dt
         a = th + om * dt
         body[i, 2] = math.atan2(math.sin(a), math.cos(a))
+
+
+# the filters' kernels inline code of these modules: recompile when one of them changed
+bind_to_inlined(globals(), [PK.__file__, vmath.__file__, row_threads.__file__])

@@ -214,6 +214,10 @@ def idle_polls() -> int:
             t0 = time.perf_counter()
             _polls(ctrl, count)
             took = time.perf_counter() - t0
+        for _ in range(4):  # the fastest of a few: a preempted measurement would spin too short
+            t0 = time.perf_counter()
+            _polls(ctrl, count)
+            took = min(took, time.perf_counter() - t0)
         _idle_polls = max(1000, int(count * IDLE_SECONDS / took))
     return _idle_polls
 
@@ -292,6 +296,15 @@ class RowThreads:
         self._work, self._args = work, args
         self._errors: list[BaseException] = []
         self._go = [threading.Event() for _ in range(threads - 1)]
+        if threads > 1:
+            # compile (or load) what the helpers call here, on this thread: a helper holding
+            # numba's compiler lock when the process forks would leave the child deadlocked
+            probe = np.zeros(8, np.int64)
+            probe[STOP] = 1
+            serve(probe, *args)  # returns at once: STOP
+            post(probe)
+            _awake(probe)
+            _stop(probe)
         helpers = [threading.Thread(target=_help, args=(self.ctrl, go, serve, args, self._errors),
                                     name=f"rows-{k + 1}", daemon=True) for k, go in enumerate(self._go)]
         for h in helpers:

@@ -37,7 +37,8 @@ The serial line is paced at the baud rate too (``pace_serial``, on by default), 
 byte (8N1), each way: the module takes bytes from the pty no faster than they would arrive
 over a UART, so a host that writes faster finds the pty's buffer filling and its writes
 blocking (what RTS/CTS flow control does to it), and a frame the module sends is written
-to the pty when its last byte would have arrived, one frame after the other. At 115200 baud
+to the pty when its last byte would have arrived, one frame after the other; what does not
+fit the module's ``serial_buffer`` (1024 bytes) while the line drains is dropped. At 115200 baud
 an 84-byte broadcast takes 8.7 ms on the serial line against 3.7 ms on the air: for one
 module's own traffic the UART, not the air, is the narrower pipe.
 
@@ -285,12 +286,18 @@ class XBeeModuleEmulator:
         response listener only after the answer has arrived and then waits 4 s.
     pace_serial : bool
         Pace the serial line at ``baud`` in both directions (see "Air time and queueing").
+    serial_buffer : int
+        Bytes the module holds for the host while the paced line drains (its UART transmit
+        buffer, a few hundred bytes on real modules); a frame that would not fit is dropped
+        and counted in ``counters.write_overflow``, so traffic from the air beyond the
+        line's rate is lost rather than delivered ever later.
     """
 
     def __init__(self, air: XBeeAir, position: Callable[[], tuple[float, float]], address64: int,
                  baud: int = 115200, api_mode: int = 2, protocol: str = "zigbee", node_id: str = "qbot1", *,
                  address16: int | None = None, hardware_version: int = 0x2E41, firmware_version: int | None = None,
-                 max_payload: int | None = None, response_delay: float = 0.001, pace_serial: bool = True):
+                 max_payload: int | None = None, response_delay: float = 0.001, pace_serial: bool = True,
+                 serial_buffer: int = 1024):
         if protocol not in _PROTOCOLS:
             raise ValueError(f"protocol must be one of {_PROTOCOLS}, not {protocol!r}")
         if api_mode not in (1, 2):
@@ -302,6 +309,7 @@ class XBeeModuleEmulator:
         self.baud, self.protocol, self.node_id = int(baud), protocol, node_id
         self.response_delay = float(response_delay)
         self.pace_serial = bool(pace_serial)
+        self.serial_buffer = int(serial_buffer)
         self._byte_time = 10.0 / self.baud  #: one 8N1 byte on the line, s
         self._rx_free_at = 0.0  #: when the bytes taken from the host so far have all arrived
         self._tx_free_at = 0.0  #: when the module's last frame to the host has been sent
@@ -468,6 +476,10 @@ class XBeeModuleEmulator:
         if self.pace_serial:  # on the pty when its last byte would have arrived, in order
             with self.air._cond:  # (re-entrant: the air's events run holding it)
                 now = self.air.clock()
+                backlog = max(0.0, self._tx_free_at - now) / self._byte_time  # bytes not yet sent
+                if backlog + len(raw) > self.serial_buffer:
+                    self.counters.write_overflow += 1
+                    return
                 self._tx_free_at = max(now, self._tx_free_at) + len(raw) * self._byte_time
                 self.air._schedule(self._tx_free_at, lambda: self._write_raw(raw, on_written))
             return

@@ -321,4 +321,19 @@ def test_report_keeps_the_trials_of_different_scenarios_apart(tmp_path, capsys):
     doc = json.loads(out_json.read_text())
     assert [d["scenario"] for d in doc["scenarios"]] == ["paper_case1", "paper_case2"]
     assert all(d["runs"] == 2 and len(d["robots"]) == 3 for d in doc["scenarios"])
-    assert sorted(p.name for p in (tmp_path / "plots").iterdir()) == ["paper_case1", "paper_case2"]
+    assert sorted(p.name for p in (tmp_path / "plots").iterdir()) == ["1_paper_case1", "2_paper_case2"]
+
+
+def test_report_separates_runs_of_one_scenario_with_other_settings(tmp_path, capsys):
+    from pathlib import Path
+
+    cfg = Path(__file__).resolve().parents[1] / "config" / "paper_case1.yaml"
+    for n in (200, 300):
+        assert main(["sim", str(cfg), "--runs", "1", "--set", "sim.duration=0.05", "--set",
+                     f"particle_filter.particles={n}", "--log", str(tmp_path / f"n{n}"), "--quiet"]) == 0
+    capsys.readouterr()
+    assert main(["report", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "2 trial(s), 2 scenario(s)" in out
+    assert "scenario paper_case1 [particle_filter.particles=200]: 1 trial(s)" in out
+    assert "scenario paper_case1 [particle_filter.particles=300]: 1 trial(s)" in out

@@ -81,27 +81,45 @@ def test_compiled_draws_are_the_generators_own(bitgen):
     np.testing.assert_array_equal(got[:5], b.random(5))
 
 
-def test_jit_cache_of_a_module_is_dropped_when_an_inlined_module_changes(tmp_path):
-    from qbot_runtime.jit_cache import invalidate_stale
+def test_a_cached_kernel_is_compiled_again_when_a_module_it_inlines_changes(tmp_path):
+    """numba checks only the kernel's own file; bind_to_inlined adds the inlined sources.
+    Also the race a long-lived process makes: it imports, the inlined module is edited, and
+    only then it compiles and saves the old code; a new process must not take that."""
+    import subprocess
+    import sys
+    import textwrap
 
-    mod, dep = tmp_path / "kernels.py", tmp_path / "inlined.py"
-    mod.write_text("x = 1\n")
-    dep.write_text("y = 1\n")
-    cache = tmp_path / "__pycache__"
-    cache.mkdir()
+    pkg = tmp_path / "jitpkg"
+    pkg.mkdir()
+    (pkg / "__init__.py").write_text("")
+    dep = pkg / "dep.py"
+    dep.write_text("import numba\n\n@numba.njit(inline='always')\ndef g():\n    return 1\n")
+    (pkg / "kern.py").write_text(textwrap.dedent("""
+        from pathlib import Path
+        import numba
+        from qbot_runtime.jit_cache import bind_to_inlined
+        from . import dep
 
-    def cached(name="kernels"):
-        for ext in ("nbi", "nbc"):
-            (cache / f"{name}.f-3.py311.{ext}").write_text("old")
+        @numba.njit(cache=True)
+        def f():
+            return dep.g()
 
-    cached()
-    cached("other")  # another module's cache is not touched
-    assert invalidate_stale(str(mod), [str(dep)]) is True  # no stamp yet: drop what is there
-    assert not list(cache.glob("kernels.*.nb?")) and len(list(cache.glob("other.*"))) == 2
-    cached()
-    assert invalidate_stale(str(mod), [str(dep)]) is False  # unchanged: keep the cache
-    assert len(list(cache.glob("kernels.*.nb?"))) == 2
-    dep.write_text("y = 2\n")
-    assert invalidate_stale(str(mod), [str(dep)]) is True
-    assert not list(cache.glob("kernels.*.nb?"))
-    assert invalidate_stale(str(mod), [str(tmp_path / "missing.py")]) is False  # unreadable: no harm
+        BOUND = bind_to_inlined(globals(), [Path(__file__).with_name("dep.py")])
+    """))
+
+    def run(code):
+        out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=120)
+        assert out.returncode == 0, out.stderr
+        return out.stdout.split()
+
+    assert run("from jitpkg import kern; print(kern.BOUND, kern.f())") == ["1", "1"]
+    assert run("from jitpkg import kern; print(kern.f())") == ["1"]  # from the cache
+    dep.write_text(dep.read_text().replace("return 1", "return 2"))
+    assert run("from jitpkg import kern; print(kern.f())") == ["2"]  # recompiled
+    # the long-lived process: imported with g() == 3 in the file... then the file changes
+    dep.write_text(dep.read_text().replace("return 2", "return 3"))
+    stale = ("from pathlib import Path; from jitpkg import kern, dep; "
+             "p = Path(dep.__file__); p.write_text(p.read_text().replace('return 3', 'return 4')); "
+             "print(kern.f())")
+    assert run(stale) == ["3"]  # it compiled (and saved) what it had imported
+    assert run("from jitpkg import kern; print(kern.f())") == ["4"]  # not taken from that save

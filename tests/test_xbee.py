@@ -605,3 +605,26 @@ def test_a_flood_is_held_to_the_uart_rate(lab):
     assert took >= 0.95 * n * frame_bytes * 10 / 115200, took
     got = _collect(rb, n)
     assert [p[0] for p, _ in got] == list(range(n))  # in order, none lost on the way
+
+
+def test_traffic_beyond_a_slow_line_is_dropped_not_delayed(lab):
+    """Two senders flood a receiver whose host line runs at 9600 baud (under 1 kB/s): what
+    its serial buffer cannot hold is dropped and counted, and what is delivered is fresh
+    (the backlog never exceeds the buffer's line time)."""
+    air = lab.air(queue_limit=64)
+    rx = lab.module(air, (0.0, 0.0), A1, baud=9600, serial_buffer=600)
+    senders = [lab.module(air, (1.0, 0.0), A2), lab.module(air, (0.0, 1.0), A3)]
+    radios = [lab.radio(m) for m in senders]
+    r_rx = lab.radio(rx, "baud=9600")
+    n = 20
+    for i in range(n):
+        for k, r in enumerate(radios):
+            r.send(bytes([k, i]) * 42)
+    assert wait_for(lambda: all(r.counters.tx_ok == n for r in radios))
+    t_sent = time.monotonic()
+    c = rx.counters
+    assert wait_for(lambda: c.rx_delivered + c.write_overflow == 2 * n)
+    got = _collect(r_rx, c.rx_delivered)
+    drained = time.monotonic() - t_sent
+    assert c.write_overflow > 0 and len(got) == c.rx_delivered
+    assert drained < 600 * 10 / 9600 + 1.0, drained  # at most a buffer's worth was queued
