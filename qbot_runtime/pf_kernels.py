@@ -164,7 +164,7 @@ def _gather(src, idx, dst):
 
 @_jit
 def _systematic_gather(weights, u, src, dst):
-    """resampling.systematic's indexes for offset ``u``, gathered: dst[:, k] = src[:, idx[k]].
+    """resampling.systematic's indexes for offset ``u``, then :func:`_gather` of them.
 
     The same arithmetic as the numpy form: cumulative sums in order, positions (u + k) / N
     scaled by the total, a linear merge clipped to N - 1; returns the extent of each row.
@@ -173,8 +173,7 @@ def _systematic_gather(weights, u, src, dst):
     total = 0.0
     for j in range(n):
         total += weights[j]
-    lo0 = lo1 = math.inf
-    hi0 = hi1 = -math.inf
+    idx = np.empty(n, np.int64)
     j = 0
     c = weights[0]
     for k in range(n):
@@ -182,15 +181,8 @@ def _systematic_gather(weights, u, src, dst):
         while j < n - 1 and c <= p:
             j += 1
             c += weights[j]
-        a = src[0, j]
-        b = src[1, j]
-        dst[0, k] = a
-        dst[1, k] = b
-        lo0 = min(lo0, a)
-        hi0 = max(hi0, a)
-        lo1 = min(lo1, b)
-        hi1 = max(hi1, b)
-    return hi0 - lo0, hi1 - lo1
+        idx[k] = j
+    return _gather(src, idx, dst)
 
 
 def resample_systematic(weights, rng, src, dst, use_numba: bool = True) -> tuple[float, float]:
