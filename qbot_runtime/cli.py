@@ -177,8 +177,10 @@ def _simulate(sc: Scenario, seeds: list[int], jobs: int, quiet: bool, log_root: 
 
 def _one_thread_per_job() -> None:
     """Pool initializer: one thread per job process (the batch world would use every core)."""
+    from .registry import resolve
+
     try:
-        from sim_backend.batch_world import set_default_threads
+        set_default_threads = resolve("sim.set_default_threads")
     except ImportError:  # pragma: no cover - the simulator is not installed
         return
     set_default_threads(1)

@@ -43,8 +43,9 @@ used for the same draws in the same order as World uses it. With ``noise_streams
 BatchWorld run repeats World's run number for number: uniform draws are made inside the
 compiled row kernel from the generator's own state (:func:`qbot_runtime.vmath.next_double`,
 PCG64 about 2.3 ns a double, no per-call overhead), gaussian ones by numpy row by row.
-Which thread computes a row changes no draw and no number. ``noise_streams="batch"`` draws the whole (n, N) block in one call from one extra
-generator, an SFC64 (about 1.5 ns a double): reproducible, but a different run from World's.
+Which thread computes a row changes no draw and no number. ``noise_streams="batch"`` draws
+the whole (n, N) block in one call from one extra generator, an SFC64 (about 1.5 ns a
+double): reproducible, but a different run from World's.
 Resampling and roughening always draw from the robot's own generator.
 
 Equivalence with World
@@ -222,7 +223,6 @@ class BatchWorld:
         self.P = np.empty((n, 2, N))
         self.log_w = np.zeros((n, N))
         self.weights = np.empty((n, N))
-        self.scratch = np.empty((n, N))
         self.noise = np.zeros((n, N))
         self.estimate = np.empty((n, 2))
         for i in range(n):
@@ -234,7 +234,6 @@ class BatchWorld:
         self._rough = pfc.roughening / math.sqrt(N)
         self._cloud = np.empty((2, N))  # a resample's gathered cloud
         self._z = np.empty((N, 2))  # roughening draws, (N, 2) as ParticleFilter draws them
-        self._peaks = np.empty(n)
         self._sums = np.empty((n, 4))
         self._d2 = np.empty(n)
         self._readings = np.empty(n)
