@@ -24,7 +24,7 @@ Phases (``RobotCore.step`` order)::
 
 The particle filters are :func:`qbot_runtime.pf_kernels.weigh_row`, the very row code of
 World's filters (with :mod:`qbot_runtime.vmath`'s vectorised ``log`` and ``exp``), one row
-per robot, shared over threads by :mod:`.row_threads` (``pf_work``, ``pf_serve``).
+per robot, shared over threads by :mod:`.row_threads` (``pf_rows``).
 """
 
 from __future__ import annotations
@@ -41,7 +41,7 @@ from qbot_runtime import vmath
 from qbot_runtime.jit_cache import bind_to_inlined
 
 from . import row_threads
-from .row_threads import row_done, serve_claim, wait_done, work_claim
+from .row_threads import claim, finish, row_done
 
 _jit = numba.njit(cache=True, fastmath=False, nogil=True)
 
@@ -102,9 +102,9 @@ def pf_readings(hand, log_d2_sensor, sensor_noise, offset, half_slope, readings,
 
 
 @numba.njit(**PK._FUSED)
-def pf_work(ctrl, P, hand, noise, draw, fns, states, scale, readings, active, offset, half_slope, min_d2,
-            inv2r, log_w, weights, ess_min, sums, estimate, code):
-    """(11)-(14) for every active robot: the caller's side of :class:`.row_threads.RowThreads`.
+def pf_rows(ctrl, helper, P, hand, noise, draw, fns, states, scale, readings, active, offset, half_slope,
+            min_d2, inv2r, log_w, weights, ess_min, sums, estimate, code):
+    """(11)-(14) for every active robot, the rows shared by :class:`.row_threads.RowThreads`.
 
     Row i is :func:`qbot_runtime.pf_kernels.weigh_row` of robot i's filter (with ``draw``,
     its noise row first drawn from its own generator, ``fns[i]``, ``states[i]``): the same
@@ -114,26 +114,13 @@ def pf_work(ctrl, P, hand, noise, draw, fns, states, scale, readings, active, of
     ``sums[i]`` = (S, Q, Ex, Ey).
     """
     n = log_w.shape[0]
-    i = work_claim(ctrl, n)
+    i = claim(ctrl, n, helper)
     while i >= 0:
         _pf_row(i, P, hand, noise, draw, fns, states, scale, readings, active, offset, half_slope,
                 min_d2, inv2r, log_w, weights, ess_min, sums, estimate, code)
         row_done(ctrl)
-        i = work_claim(ctrl, n)
-    wait_done(ctrl, n)
-
-
-@numba.njit(**PK._FUSED)
-def pf_serve(ctrl, P, hand, noise, draw, fns, states, scale, readings, active, offset, half_slope, min_d2,
-             inv2r, log_w, weights, ess_min, sums, estimate, code):
-    """The helper threads' side of :func:`pf_work`: rows of every posted tick until idle."""
-    n = log_w.shape[0]
-    i = serve_claim(ctrl, n)
-    while i >= 0:
-        _pf_row(i, P, hand, noise, draw, fns, states, scale, readings, active, offset, half_slope,
-                min_d2, inv2r, log_w, weights, ess_min, sums, estimate, code)
-        row_done(ctrl)
-        i = serve_claim(ctrl, n)
+        i = claim(ctrl, n, helper)
+    finish(ctrl, n, helper)
 
 
 @numba.njit(inline="always")

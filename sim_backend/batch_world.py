@@ -252,7 +252,7 @@ class BatchWorld:
         self.pf_skipped = np.zeros(n, np.int64)
         # (11)-(14) of every robot per tick, the rows shared by this thread and threads - 1 helpers
         mdl = self.model
-        self._rows = RowThreads(K.pf_serve, K.pf_work, (
+        self._rows = RowThreads(K.pf_rows, (
             self.P, self.hand, self.noise, bool(self._draw_in_kernel), self._draw_fn, self._draw_state,
             float(self._noise_scale), self._readings, self._active, float(mdl.offset),
             float(mdl._half_slope), float(mdl._min_d2), 0.5 / self.R, self.log_w, self.weights,

@@ -29,9 +29,15 @@ ASLEEP and CLAIMS means no wake-up is lost). A claim is a compare-and-swap on CL
 rows are never claimed twice; the caller reopens CLAIMS only after every row of the last
 tick is done, so a helper never works on a tick that is not current.
 
-Kernels written for it: ``serve(ctrl, n, *args)`` loops ``row = serve_claim(ctrl, n)``
-until it returns -1 (stop) and ``work(ctrl, n, *args)`` loops ``row = work_claim(ctrl, n)``
-until -1 and ends with ``wait_done(ctrl, n)``; each calls ``row_done(ctrl)`` after a row.
+A kernel written for it, ``kernel(ctrl, helper, *args)``, is called with ``helper`` True on
+the helper threads and False on the caller, and loops::
+
+    i = claim(ctrl, n, helper)
+    while i >= 0:
+        ...row i...
+        row_done(ctrl)
+        i = claim(ctrl, n, helper)
+    finish(ctrl, n, helper)
 """
 
 from __future__ import annotations
@@ -176,6 +182,19 @@ def serve_claim(ctrl, n):
             return -1
 
 
+@numba.njit(inline="always")
+def claim(ctrl, n, helper):
+    """The next row for this thread: serve_claim on a helper, work_claim on the caller."""
+    return serve_claim(ctrl, n) if helper else work_claim(ctrl, n)
+
+
+@numba.njit(inline="always")
+def finish(ctrl, n, helper):
+    """The caller waits for the rows still in other hands; a helper returns at once."""
+    if not helper:
+        wait_done(ctrl, n)
+
+
 @numba.njit(nogil=True, cache=True)
 def post(ctrl):
     """Post a tick (its inputs are in place); True if a helper sleeps and must be woken."""
@@ -235,10 +254,10 @@ def available_cores() -> int:
         return max(1, os.cpu_count() or 1)
 
 
-def _help(ctrl: np.ndarray, go: threading.Event, serve: Callable, args: tuple, errors: list) -> None:
+def _help(ctrl: np.ndarray, go: threading.Event, kernel: Callable, args: tuple, errors: list) -> None:
     try:
         while not ctrl[STOP]:
-            serve(ctrl, *args)  # returns to stop, or to sleep (counted in ASLEEP) when idle
+            kernel(ctrl, True, *args)  # returns to stop, or to sleep (counted in ASLEEP) when idle
             if ctrl[STOP]:
                 return
             go.wait()
@@ -265,10 +284,10 @@ class RowThreads:
 
     Parameters
     ----------
-    serve, work
-        the helper's and the caller's compiled kernels (see the module docstring), both
-        called as ``kernel(ctrl, *args)``; ``args`` are fixed for the object's lifetime
-        (arrays the caller refills between ticks).
+    kernel
+        the compiled kernel (see the module docstring), called as ``kernel(ctrl, helper,
+        *args)``; ``args`` are fixed for the object's lifetime (arrays the caller refills
+        between ticks).
     args
         the arguments after ``ctrl``.
     threads
@@ -283,7 +302,7 @@ class RowThreads:
     Python 3.12+ warns about forking a multi-threaded process).
     """
 
-    def __init__(self, serve: Callable, work: Callable, args: tuple, threads: int = 1, rows: int | None = None):
+    def __init__(self, kernel: Callable, args: tuple, threads: int = 1, rows: int | None = None):
         if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
             raise ValueError(f"threads must be an integer >= 1, got {threads!r}")
         if rows is not None:
@@ -293,7 +312,7 @@ class RowThreads:
         self.ctrl = np.zeros(8, np.int64)
         self.ctrl[CLAIMS] = 1 << 62  # no tick posted: nothing to claim
         self.ctrl[IDLE] = idle_polls() if threads > 1 else 0
-        self._work, self._args = work, args
+        self._kernel, self._args = kernel, args
         self._errors: list[BaseException] = []
         self._go = [threading.Event() for _ in range(threads - 1)]
         if threads > 1:
@@ -301,11 +320,11 @@ class RowThreads:
             # numba's compiler lock when the process forks would leave the child deadlocked
             probe = np.zeros(8, np.int64)
             probe[STOP] = 1
-            serve(probe, *args)  # returns at once: STOP
+            kernel(probe, True, *args)  # returns at once: STOP
             post(probe)
             _awake(probe)
             _stop(probe)
-        helpers = [threading.Thread(target=_help, args=(self.ctrl, go, serve, args, self._errors),
+        helpers = [threading.Thread(target=_help, args=(self.ctrl, go, kernel, args, self._errors),
                                     name=f"rows-{k + 1}", daemon=True) for k, go in enumerate(self._go)]
         for h in helpers:
             h.start()
@@ -320,7 +339,7 @@ class RowThreads:
         if post(self.ctrl) and os.getpid() == self._pid:  # a forked child has no helpers: it
             for go in self._go:                            # does every row itself
                 go.set()
-        self._work(self.ctrl, *self._args)
+        self._kernel(self.ctrl, False, *self._args)
         if self._errors:  # pragma: no cover - the kernels do not raise
             raise self._errors[0]
 

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from sim_backend.batch_world import run_batch
-from sim_backend.row_threads import RowThreads, row_done, serve_claim, wait_done, work_claim
+from sim_backend.row_threads import RowThreads, claim, finish, row_done
 
 from .conftest import short_case1
 
@@ -25,30 +25,20 @@ def _row(i, tick, hits, who, me):
 
 
 @numba.njit(nogil=True)
-def _work(ctrl, tick, hits, who):
+def _rows(ctrl, helper, tick, hits, who):
     n = hits.shape[0]
-    i = work_claim(ctrl, n)
+    i = claim(ctrl, n, helper)
     while i >= 0:
-        _row(i, tick, hits, who, 0)
+        _row(i, tick, hits, who, 1 if helper else 0)
         row_done(ctrl)
-        i = work_claim(ctrl, n)
-    wait_done(ctrl, n)
-
-
-@numba.njit(nogil=True)
-def _serve(ctrl, tick, hits, who):
-    n = hits.shape[0]
-    i = serve_claim(ctrl, n)
-    while i >= 0:
-        _row(i, tick, hits, who, 1)
-        row_done(ctrl)
-        i = serve_claim(ctrl, n)
+        i = claim(ctrl, n, helper)
+    finish(ctrl, n, helper)
 
 
 @pytest.mark.parametrize("threads", [1, 2, 3])
 def test_every_row_is_done_once_per_tick(threads):
     hits, who, tick = np.zeros(37, np.int64), np.full(37, -1), np.zeros(1)
-    with RowThreads(_serve, _work, (tick, hits, who), threads) as rt:
+    with RowThreads(_rows, (tick, hits, who), threads) as rt:
         for k in range(1, 301):
             rt.run()
             assert np.all(hits == k), f"tick {k}: rows done {hits.tolist()}"
@@ -59,7 +49,7 @@ def test_every_row_is_done_once_per_tick(threads):
 def test_a_sleeping_helper_is_woken_and_helpers_stop():
     hits, who, tick = np.zeros(64, np.int64), np.full(64, -1), np.zeros(1)
     before = threading.active_count()
-    rt = RowThreads(_serve, _work, (tick, hits, who), 2)
+    rt = RowThreads(_rows, (tick, hits, who), 2)
     assert threading.active_count() == before + 1
     rt.run()
     time.sleep(0.05)  # idle far past the spin: the helper sleeps on its Event
@@ -74,7 +64,7 @@ def test_a_sleeping_helper_is_woken_and_helpers_stop():
     assert threading.active_count() == before
     with pytest.raises(RuntimeError):
         rt.run()
-    RowThreads(_serve, _work, (tick, hits, who), 2)  # dropped at once: garbage collection stops it
+    RowThreads(_rows, (tick, hits, who), 2)  # dropped at once: garbage collection stops it
     gc.collect()
     assert threading.active_count() == before
 
@@ -82,7 +72,7 @@ def test_a_sleeping_helper_is_woken_and_helpers_stop():
 def test_bad_thread_counts_are_refused():
     for bad in (0, -1, 1.5, True, "2"):
         with pytest.raises(ValueError):
-            RowThreads(_serve, _work, (), bad)
+            RowThreads(_rows, (), bad)
 
 
 def test_batch_world_numbers_do_not_depend_on_threads():
@@ -120,7 +110,7 @@ def test_a_sleeping_helper_is_always_counted_so_a_post_wakes_it():
 
     rng = np.random.default_rng(0)
     hits, who, tick = np.zeros(48, np.int64), np.full(48, -1), np.zeros(1)
-    with RowThreads(_serve, _work, (tick, hits, who), 3) as rt:
+    with RowThreads(_rows, (tick, hits, who), 3) as rt:
         for k in range(400):
             rt.run()
             if rng.random() < 0.15:
