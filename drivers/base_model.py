@@ -1,38 +1,53 @@
 """Wheel torques to wheel-speed set-points, and the serial machinery the motor bases share.
 
-Neither the iRobot Create nor the Kobuki takes torque: both take wheel *speeds*. The
-runtime commands wheel torques (tau_l, tau_r) of eqs. (6)-(7), so a base driver runs the
-robot model forward to turn torques into the speeds the torques would produce:
+Neither the iRobot Create nor the Kobuki takes torque: both take wheel *speeds*. A speed
+base is therefore two layers:
 
-    (F, tau)   = inverse of (6)-(7)               kinematics.force_torque_from_wheels
-    nu        += F / m * dt                       (1), dt = time since the previous command
-    omega     += tau / J * dt                     (1), on the injected clock
-    v_l, v_r   = nu - omega l / 2, nu + omega l / 2
+* :class:`SpeedBase` (the :class:`~qbot_runtime.ports.MotorBase` port) runs the robot
+  model forward to turn the wheel torques (tau_l, tau_r) of eqs. (6)-(7) into the speeds
+  the torques would produce, in :class:`WheelSetpointModel`::
 
-The wheel linear speeds are then limited in two stages:
+      (F, tau)   = inverse of (6)-(7)               kinematics.force_torque_from_wheels
+      nu        += F / m * dt                       (1), dt = time since the previous command
+      omega     += tau / J * dt                     (1), on the injected clock
+      v_l, v_r   = nu - omega l / 2, nu + omega l / 2
 
-* **clamp** (at command time): if either |v_l| or |v_r| exceeds the base's wheel limit
-  ``v_max``, both are scaled by the same factor, which keeps the turning radius, and
-  (nu, omega) are recomputed from the clamped speeds so the integrator does not wind up
+* a :class:`WheelLink` carries those set-points to the wheels and measured speeds back:
+  :class:`SerialWheelLink` speaks a base's serial protocol in this process (subclassed
+  by the Create and Kobuki drivers), ``drivers.base_guard.GuardLink`` hands them to a guard
+  process that owns the serial port.
+
+The wheel linear speeds are limited in two stages:
+
+* **clamp** (at command time, in the model): if either |v_l| or |v_r| exceeds the base's
+  wheel limit ``v_max``, both are scaled by the same factor, which keeps the turning radius,
+  and (nu, omega) are recomputed from the clamped speeds so the integrator does not wind up
   beyond what the base can do (anti-windup). |nu| and |omega| also saturate at the robot
   model's ``v_max`` and ``omega_max``.
-* **rate limit** (at send time): a writer thread sends the latest set-point at the base's
-  rate (default 50 Hz), moving each wheel by at most ``accel / rate`` per send.
+* **rate limit** (at send time, in the link): a writer thread sends the latest set-point at
+  the base's rate (default 50 Hz), moving each wheel by at most ``accel / rate`` per send.
 
-Following the encoders: when the base reports measured wheel speeds, (nu, omega) relax
-towards the measured values with a time constant ``follow_tau`` (s),
-``x += (1 - exp(-dt / follow_tau)) (x_measured - x)``, so the integrated speeds cannot
-drift away from the real ones over seconds while the base's own short lag (a few tens of
-ms) does not fight the commanded acceleration. ``follow_tau = 0`` snaps to every reading;
-a negative value disables following.
+Following the encoders: in RUN, when the base reports measured wheel speeds, (nu, omega)
+relax towards the measured values with a time constant ``follow_tau`` (s),
+``x += (1 - exp(-dt / follow_tau)) (x_measured - x)``, so the integrated speeds cannot drift
+away from the real ones over seconds while the base's own short lag (a few tens of ms) does
+not fight the commanded acceleration. ``follow_tau = 0`` snaps to every reading; a negative
+value disables following.
 
-``stop()`` zeroes the model and the rate limiter at once (no ramp) and wakes the writer,
-which sends zero speed immediately; the caller never waits on I/O. ``close()`` stops,
-then writes the base's shutdown bytes synchronously and closes the port.
+STOP and HOLD (the failsafe's modes) never follow the encoders:
 
+* :meth:`SpeedBase.stop` zeroes the model and latches it (readings are ignored), and the
+  link latches zero: its writer sends zero speed at once, without the ramp (a stop is not
+  slowed by the acceleration limit), and then zero at the base's command rate until the next
+  :meth:`SpeedBase.command`. Before this latch a stopped Kobuki kept being commanded the
+  wheels' own (lagging) speed, read back from its encoders: it crept on for good.
+* :meth:`SpeedBase.hold` integrates the torques of u = 0 with following off: no new
+  acceleration, and a set-point that the wheels cannot drag along.
+
+``close()`` stops, then writes the base's shutdown bytes synchronously and closes the port.
 Non-finite torques are dropped, counted (``info()["rejected_commands"]``) and stop the
-wheels; no ValueError escapes. Threads: one reader (serial reads with a 50 ms timeout, so
-close() returns within about that) and one writer, both daemon threads.
+wheels; no ValueError escapes. Threads of a serial link: one reader (serial reads with a
+50 ms timeout, so close() returns within about that) and one writer, both daemon threads.
 """
 
 from __future__ import annotations
@@ -43,10 +58,12 @@ import threading
 import time
 from collections import deque
 from dataclasses import dataclass
+from typing import Callable
 
 import serial
 
 from qbot_runtime.config import RobotModelSection
+from qbot_runtime.device_url import DeviceURL
 from qbot_runtime.errors import DeviceInitError, DeviceIOError
 from qbot_runtime.kinematics import force_torque_from_wheels
 from qbot_runtime.ports import Clock, MotorBase, WheelSpeeds
@@ -129,9 +146,15 @@ class WheelSetpointModel:
         self._t_last: float | None = None
         self.commands = 0
         self.rejected = 0
+        self.stopped = True  #: latched by stop(); a base stands still until commanded
+        self._following = True  # encoder readings may pull (nu, omega); off in STOP and HOLD
 
-    def command(self, tau_l: float, tau_r: float) -> bool:
-        """Integrate one torque command; False (counted, model stopped) if non-finite."""
+    def command(self, tau_l: float, tau_r: float, follow: bool = True) -> bool:
+        """Integrate one torque command; False (counted, model stopped) if non-finite.
+
+        ``follow`` says whether encoder readings may pull the set-point until the next
+        command (RUN: True; HOLD: False). A command releases the latch of :meth:`stop`.
+        """
         try:
             tl, tr = float(tau_l), float(tau_r)
         except (TypeError, ValueError):
@@ -153,16 +176,24 @@ class WheelSetpointModel:
             omega = max(-m.omega_max, min(m.omega_max, self.omega + tau / m.inertia * dt))
             self._set_from_wheels(*clamp_pair(*self._wheels(nu, omega), self.limits.v_max))
             self.commands += 1
+            self.stopped = False
+            self._following = follow
         return True
 
     def stop(self) -> None:
-        """Zero speed now; the next command integrates from rest."""
+        """Zero speed now, latched: encoder readings are ignored until the next command,
+        which integrates from rest."""
         with self._lock:
             self.nu = self.omega = 0.0
             self._t_last = None
+            self.stopped = True
+            self._following = False
 
     def follow(self, v_l: float, v_r: float, dt: float) -> None:
-        """Relax (nu, omega) towards measured wheel linear speeds (m/s) seen ``dt`` s apart."""
+        """Relax (nu, omega) towards measured wheel linear speeds (m/s) seen ``dt`` s apart.
+
+        Ignored while stopped or holding (see :meth:`stop`, :meth:`command`).
+        """
         tau = self.limits.follow_tau
         if tau < 0 or not (math.isfinite(v_l) and math.isfinite(v_r)):
             return
@@ -170,6 +201,8 @@ class WheelSetpointModel:
         half = 0.5 * self.model.axle_length
         nu_m, omega_m = 0.5 * (v_l + v_r), (v_r - v_l) / (2.0 * half)
         with self._lock:
+            if not self._following:
+                return
             self.nu += k * (nu_m - self.nu)
             self.omega += k * (omega_m - self.omega)
 
@@ -219,41 +252,75 @@ class RateMeter:
         return (len(self._t) - 1) / (self._t[-1] - self._t[0])
 
 
-class SerialMotorBase(MotorBase):
-    """A wheel-speed base on a serial port: reader + writer threads around a set-point model.
+class WheelLink(abc.ABC):
+    """Wheel-speed set-points to a base's wheels, measured wheel speeds back.
+
+    The owner (a :class:`SpeedBase`) sets :attr:`on_speeds`, called with measured wheel
+    linear speeds ``(v_l, v_r, dt)`` (m/s, over ``dt`` s) from the link's thread, and
+    :attr:`on_stopped`, called with a reason when the link stopped the wheels by itself (a
+    guard's command timeout).
+    """
+
+    where: str = "base"
+    on_speeds: Callable[[float, float, float], None] | None = None
+    on_stopped: Callable[[str], None] | None = None
+
+    @abc.abstractmethod
+    def set_speeds(self, v_l: float, v_r: float) -> None:
+        """The wheel linear speed set-points (m/s, clamped); releases a stop's latch."""
+
+    @abc.abstractmethod
+    def stop(self) -> None:
+        """Zero speed now, without the ramp, held until the next :meth:`set_speeds`."""
+
+    @abc.abstractmethod
+    def info(self) -> dict:
+        """What the link knows: counters, rates, base state."""
+
+    @abc.abstractmethod
+    def close(self) -> None:
+        """Zero speed, the base's shutdown bytes, release the port. Idempotent."""
+
+    @property
+    @abc.abstractmethod
+    def io_error(self) -> str | None:
+        """Why the link failed, or None while it works."""
+
+
+class SerialWheelLink(WheelLink):
+    """A wheel-speed base on a serial port: a reader and a writer thread.
 
     Subclasses implement :meth:`_handshake` (bytes sent on open), :meth:`_speed_bytes`
     (one set-point on the wire), :meth:`_feed` (parse received bytes, call
     :meth:`_feedback` on every valid frame and :meth:`_publish` for measured speeds) and
     :meth:`_shutdown_bytes` (sent on close after zero speed).
+
+    The writer sends, every ``1 / rate`` s, the set-point moved through the ramp; while
+    stopped (from open until the first :meth:`set_speeds`, and after every :meth:`stop`)
+    it sends zero, and a :meth:`stop` is sent at once, out of schedule, without the ramp.
     """
 
-    kind = "base"
-
-    def __init__(self, where: str, path: str, baud: int, robot_model: RobotModelSection,
-                 clock: Clock | None, limits: BaseLimits, timeout: float, follow: bool):
+    def __init__(self, where: str, path: str, baud: int, limits: BaseLimits, timeout: float):
         limits.validate(where)
         if not (math.isfinite(timeout) and timeout > 0):
             raise DeviceInitError(f"{where}: option timeout={timeout!r} must be > 0")
         self.where, self.path, self.baud = where, path, baud
-        self.robot_model = robot_model
-        self.clock = clock if clock is not None else MonotonicClock()
         self.limits = limits
-        self.model = WheelSetpointModel(robot_model, self.clock, limits)
         self.limiter = RateLimiter(limits.accel, limits.rate)
-        self._follow = follow
+        self._target_lock = threading.Lock()
+        self._target = (0.0, 0.0)
+        self._stopped = True
         self._closing = threading.Event()
         self._closed = False
         self._close_lock = threading.Lock()
         self._wake = threading.Event()
         self._write_lock = threading.Lock()
-        self._speeds_lock = threading.Lock()
         self._first = threading.Event()
-        self._speeds: WheelSpeeds | None = None
-        self._speeds_new = False
         self._io_error: str | None = None
         self.feedback_rate = RateMeter()
+        self.last_feedback: float | None = None  #: time.monotonic() of the newest valid frame
         self.sent = 0
+        self.stops = 0
         self.last_sent: tuple[float, float] = (0.0, 0.0)
         self._ser = open_serial(path, baud, where)
         self._reader = threading.Thread(target=self._read_loop, name=f"{where} reader", daemon=True)
@@ -294,45 +361,39 @@ class SerialMotorBase(MotorBase):
     def _extra_info(self) -> dict:
         return {}
 
-    # ---- MotorBase ------------------------------------------------------------------------
-    def command(self, tau_left: float, tau_right: float) -> None:
-        """Integrate the wheel torques into the set-point the writer sends next; never waits.
+    # ---- WheelLink ------------------------------------------------------------------------
+    @property
+    def io_error(self) -> str | None:
+        return self._io_error
 
-        Non-finite torques are dropped, counted and stop the wheels. Raises DeviceIOError
-        once the serial link has failed.
-        """
-        self._raise_if_failed()
-        if not self.model.command(tau_left, tau_right):
-            self.stop()
+    @property
+    def stopped(self) -> bool:
+        """True while zero is latched (before the first set-point and after a stop)."""
+        return self._stopped
+
+    def set_speeds(self, v_l: float, v_r: float) -> None:
+        with self._target_lock:
+            self._target = (float(v_l), float(v_r))
+            self._stopped = False
 
     def stop(self) -> None:
-        """Zero the set-point and the ramp now; the writer sends zero speed at once."""
-        self.model.stop()
+        with self._target_lock:
+            self._target = (0.0, 0.0)
+            self._stopped = True
+        self.stops += 1
         self._wake.set()  # the writer resets its ramp and sends zero at once
 
-    def wheel_speeds(self) -> WheelSpeeds | None:
-        """Newest measured wheel angular speeds (rad/s) not yet returned, or None."""
-        self._raise_if_failed()
-        with self._speeds_lock:
-            if not self._speeds_new:
-                return None
-            self._speeds_new = False
-            return self._speeds
-
     def info(self) -> dict:
-        """Preflight facts: port, baud, rates, counters, set-points and base-specific state."""
         out = {
             "device": self.where, "port": self.path, "baud": self.baud,
             "feedback_rate_hz": self.feedback_rate.rate, "send_rate_hz": self.limits.rate,
-            "commands": self.model.commands, "rejected_commands": self.model.rejected,
-            "sent": self.sent, "last_sent": self.last_sent, "io_error": self._io_error,
-            "v_max": self.limits.v_max, "accel": self.limits.accel,
+            "sent": self.sent, "last_sent": self.last_sent, "stopped": self._stopped, "stops": self.stops,
+            "io_error": self._io_error, "v_max": self.limits.v_max, "accel": self.limits.accel,
         }
         out.update(self._extra_info())
         return out
 
     def close(self) -> None:
-        """Send zero speed and the shutdown bytes, stop the threads, close the port. Idempotent."""
         with self._close_lock:
             if self._closed:
                 return
@@ -359,10 +420,6 @@ class SerialMotorBase(MotorBase):
         if self._reader is not threading.current_thread():
             self._reader.join(timeout=2.0)
         close_serial(self._ser)
-
-    def _raise_if_failed(self) -> None:
-        if self._io_error is not None:
-            raise DeviceIOError(f"{self.where}: serial link failed: {self._io_error}")
 
     def _write(self, data: bytes) -> None:
         if not data:
@@ -394,10 +451,13 @@ class SerialMotorBase(MotorBase):
                 return
             if woke:
                 self._wake.clear()
-                self.limiter.reset()  # stop(): no ramp down, zero speed now
+            with self._target_lock:
+                target, stopped = self._target, self._stopped
+            if stopped:
+                self.limiter.reset()  # zero at once, no ramp down, and held
                 v_l, v_r = 0.0, 0.0
             else:
-                v_l, v_r = self.limiter.step(self.model.target())
+                v_l, v_r = self.limiter.step(target)
             try:
                 self._write(self._speed_bytes(v_l, v_r))
             except DeviceIOError:
@@ -412,14 +472,165 @@ class SerialMotorBase(MotorBase):
 
     def _feedback(self) -> None:
         """Called by subclasses on every valid feedback frame."""
-        self.feedback_rate.tick()
+        now = time.monotonic()
+        self.feedback_rate.tick(now)
+        self.last_feedback = now
         self._first.set()
 
     def _publish(self, v_l: float, v_r: float, dt: float) -> None:
-        """Measured wheel linear speeds (m/s) over ``dt`` s: store them, follow them."""
+        """Measured wheel linear speeds (m/s) over ``dt`` s, to the owner."""
+        callback = self.on_speeds
+        if callback is not None:
+            callback(v_l, v_r, dt)
+
+
+class SpeedBase(MotorBase):
+    """The :class:`~qbot_runtime.ports.MotorBase` port of a wheel-speed base.
+
+    Parameters
+    ----------
+    link : WheelLink
+        Where the set-points go (the base's serial protocol, or a guard process).
+    robot_model : RobotModelSection
+        The model the torques are integrated through.
+    clock : Clock, optional
+        dt between commands and the time stamps of wheel speeds; monotonic by default.
+    limits : BaseLimits
+        ``v_max`` (clamp), ``follow_tau``, ``max_dt``.
+    follow : bool
+        Whether measured speeds are real encoder readings worth following (RUN only).
+
+    Concrete drivers set :attr:`link_class` and implement :meth:`url_options` (the
+    validated options of a URL, checked before any device opens) and :meth:`settings`.
+    """
+
+    kind = "base"
+    link_class: type[SerialWheelLink] | None = None
+
+    def __init__(self, link: WheelLink, robot_model: RobotModelSection, clock: Clock | None,
+                 limits: BaseLimits, follow: bool):
+        self.link = link
+        self.where = link.where
+        self.robot_model = robot_model
+        self.clock = clock if clock is not None else MonotonicClock()
+        self.limits = limits
+        self.model = WheelSetpointModel(robot_model, self.clock, limits)
+        self._follow = follow
+        self._speeds_lock = threading.Lock()
+        self._speeds: WheelSpeeds | None = None
+        self._speeds_new = False
+        self.last_feedback_t: float | None = None  #: self.clock time of the newest reading
+        self.link_stops: list[str] = []  #: reasons the link stopped the wheels by itself
+        link.on_speeds = self._on_speeds
+        link.on_stopped = self._on_link_stopped
+
+    # ---- construction from a URL ----------------------------------------------------------
+    @classmethod
+    def url_options(cls, url: DeviceURL) -> dict:
+        """The keyword options of ``url`` for :attr:`link_class`, validated (DeviceInitError)."""
+        raise NotImplementedError
+
+    @classmethod
+    def settings(cls, options: dict) -> tuple[BaseLimits, bool]:
+        """(limits, follow) for the options of :meth:`url_options`."""
+        raise NotImplementedError
+
+    @staticmethod
+    def common_options(url: DeviceURL, known, bauds, baud: int, v_max: float, v_top: float) -> dict:
+        """The options every serial speed base has, validated: ``baud`` (one of ``bauds``),
+        ``timeout``, ``v_max`` (at most ``v_top``), ``accel``, ``rate``, ``follow_tau``."""
+        url.check_options(known)
+        baud = url.option("baud", baud, int)
+        if baud not in bauds:
+            raise DeviceInitError(f"{url.text}: option baud={baud} must be one of {', '.join(map(str, bauds))}")
+        return {"baud": baud,
+                "timeout": url.number("timeout", 1.0, 0.0, 60.0),
+                "v_max": url.number("v_max", v_max, 0.0, v_top),
+                "accel": url.number("accel", 1.0, 0.0, 20.0),
+                "rate": url.number("rate", 50.0, 0.0, 200.0),
+                "follow_tau": url.number("follow_tau", 0.25, -1.0, 10.0, lo_open=False)}
+
+    @classmethod
+    def open_link(cls, url: DeviceURL) -> SerialWheelLink:
+        """Open only the serial link of ``url`` (what a guard process owns)."""
+        opts = cls.url_options(url)
+        return cls.link_class(url.path, where=url.text, **opts)
+
+    @classmethod
+    def from_url(cls, url: DeviceURL, robot_model: RobotModelSection | None = None,
+                 clock: Clock | None = None) -> "SpeedBase":
+        opts = cls.url_options(url)
+        limits, follow = cls.settings(opts)
+        link = cls.link_class(url.path, where=url.text, **opts)
+        return cls(link, robot_model if robot_model is not None else RobotModelSection(), clock, limits, follow)
+
+    # ---- MotorBase ------------------------------------------------------------------------
+    def command(self, tau_left: float, tau_right: float) -> None:
+        """Integrate the wheel torques into the set-point the link sends next; never waits.
+
+        Non-finite torques are dropped, counted and stop the wheels. Raises DeviceIOError
+        once the link has failed.
+        """
+        self._drive(tau_left, tau_right, self._follow)
+
+    def hold(self, tau_left: float, tau_right: float) -> None:
+        """HOLD: the torques of u = 0 through the model, with encoder following off."""
+        self._drive(tau_left, tau_right, False)
+
+    def _drive(self, tau_left, tau_right, follow: bool) -> None:
+        self._raise_if_failed()
+        if self.model.command(tau_left, tau_right, follow=follow):
+            self.link.set_speeds(*self.model.target())
+        else:
+            self.link.stop()
+
+    def stop(self) -> None:
+        """Zero the set-point and the ramp now, latched: zero is held until the next command."""
+        self.model.stop()
+        self.link.stop()
+
+    def wheel_speeds(self) -> WheelSpeeds | None:
+        """Newest measured wheel angular speeds (rad/s) not yet returned, or None."""
+        self._raise_if_failed()
+        with self._speeds_lock:
+            if not self._speeds_new:
+                return None
+            self._speeds_new = False
+            return self._speeds
+
+    def feedback_age(self, now: float) -> float | None:
+        """Seconds since the newest wheel reading on this base's clock, None before the first."""
+        t = self.last_feedback_t
+        return None if t is None else now - t
+
+    def info(self) -> dict:
+        """Preflight facts: the link's, and the model's counters."""
+        out = dict(self.link.info())
+        out.update({"commands": self.model.commands, "rejected_commands": self.model.rejected,
+                    "model_stopped": self.model.stopped, "link_stops": list(self.link_stops)})
+        return out
+
+    def close(self) -> None:
+        """Send zero speed and the shutdown bytes, stop the threads, close the port. Idempotent."""
+        self.model.stop()
+        self.link.close()
+
+    # ---- internals ------------------------------------------------------------------------
+    def _raise_if_failed(self) -> None:
+        why = self.link.io_error
+        if why is not None:
+            raise DeviceIOError(f"{self.where}: link to the base failed: {why}")
+
+    def _on_speeds(self, v_l: float, v_r: float, dt: float) -> None:
         r = self.robot_model.wheel_radius
-        sample = WheelSpeeds(self.clock.now(), v_l / r, v_r / r)
+        now = self.clock.now()
+        sample = WheelSpeeds(now, v_l / r, v_r / r)
         with self._speeds_lock:
             self._speeds, self._speeds_new = sample, True
+            self.last_feedback_t = now
         if self._follow:
             self.model.follow(v_l, v_r, dt)
+
+    def _on_link_stopped(self, reason: str) -> None:
+        self.model.stop()  # the next command integrates from rest, not from before the stall
+        self.link_stops.append(reason)

@@ -42,12 +42,10 @@ import math
 import struct
 from collections import deque
 
-from qbot_runtime.config import RobotModelSection
 from qbot_runtime.device_url import DeviceURL
 from qbot_runtime.errors import DeviceInitError
-from qbot_runtime.ports import Clock
 
-from .base_model import BaseLimits, SerialMotorBase
+from .base_model import BaseLimits, SerialWheelLink, SpeedBase
 
 START, SAFE, FULL, DRIVE_DIRECT, SENSORS, STREAM, PAUSE_RESUME = 128, 131, 132, 145, 142, 148, 150
 STREAM_HEADER = 19
@@ -61,6 +59,8 @@ PACKETS: dict[int, str] = {
     7: ">B", 19: ">h", 20: ">h", 21: ">B", 22: ">H", 23: ">h", 24: ">b", 25: ">H", 26: ">H",
     35: ">B", 39: ">h", 40: ">h", 41: ">h", 42: ">h", 43: ">H", 44: ">H",
 }
+BAUDS = (300, 600, 1200, 2400, 4800, 9600, 14400, 19200, 28800, 38400, 57600, 115200)  #: the OI's
+OPTIONS = ("baud", "mode", "timeout", "v_max", "accel", "rate", "wheels", "follow_tau")
 INFO_IDS = (35, 22, 25, 26)
 REQUESTED_IDS = INFO_IDS + (41, 42)
 ENCODER_IDS = INFO_IDS + (43, 44)
@@ -164,10 +164,10 @@ class CreateStreamParser:
         return values
 
 
-class CreateBase(SerialMotorBase):
-    """The iRobot Create behind the MotorBase port (see the module docstring for the wire)."""
+class CreateLink(SerialWheelLink):
+    """The Create OI: Drive Direct out, the sensor stream in (see the module docstring)."""
 
-    def __init__(self, path: str, robot_model: RobotModelSection, clock: Clock | None = None, *,
+    def __init__(self, path: str, *,
                  baud: int = 57600, mode: str = "safe", timeout: float = 1.0, v_max: float = 0.5,
                  accel: float = 1.0, rate: float = 50.0, wheels: str = "requested",
                  follow_tau: float = 0.25, where: str | None = None):
@@ -189,20 +189,7 @@ class CreateBase(SerialMotorBase):
         self._counts: tuple[int, int] | None = None
         self._deltas: deque[tuple[int, int]] = deque(maxlen=4)
         limits = BaseLimits(v_max=v_max, accel=accel, rate=rate, follow_tau=follow_tau)
-        super().__init__(where, path, baud, robot_model, clock, limits, timeout,
-                         follow=(wheels == "encoders"))
-
-    @classmethod
-    def from_url(cls, url: DeviceURL, robot_model: RobotModelSection | None = None,
-                 clock: Clock | None = None) -> "CreateBase":
-        if robot_model is None:
-            robot_model = RobotModelSection()
-        return cls(url.path, robot_model, clock,
-                   baud=url.option("baud", 57600, int), mode=url.option("mode", "safe", str),
-                   timeout=url.option("timeout", 1.0, float), v_max=url.option("v_max", 0.5, float),
-                   accel=url.option("accel", 1.0, float), rate=url.option("rate", 50.0, float),
-                   wheels=url.option("wheels", "requested", str),
-                   follow_tau=url.option("follow_tau", 0.25, float), where=url.text)
+        super().__init__(where, path, baud, limits, timeout)
 
     def _handshake(self) -> bytes:
         return bytes([START, SAFE if self.mode_wanted == "safe" else FULL]) + stream_request(self.parser.ids)
@@ -254,3 +241,30 @@ class CreateBase(SerialMotorBase):
             "frames": self.parser.frames, "bad_checksum": self.parser.bad_checksum,
             "malformed": self.parser.malformed, "skipped_bytes": self.parser.skipped_bytes,
         }
+
+
+class CreateBase(SpeedBase):
+    """The iRobot Create behind the MotorBase port (see the module docstring for the wire)."""
+
+    link_class = CreateLink
+
+    @classmethod
+    def url_options(cls, url: DeviceURL) -> dict:
+        opts = cls.common_options(url, OPTIONS, BAUDS, 57600, 0.5, MAX_MM_S / 1000.0)
+        mode, wheels = url.option("mode", "safe", str), url.option("wheels", "requested", str)
+        if mode not in ("safe", "full"):
+            raise DeviceInitError(f"{url.text}: option mode={mode!r} must be 'safe' or 'full'")
+        if wheels not in ("requested", "encoders"):
+            raise DeviceInitError(f"{url.text}: option wheels={wheels!r} must be 'requested' or 'encoders'")
+        opts.update(mode=mode, wheels=wheels)
+        return opts
+
+    @classmethod
+    def settings(cls, options: dict) -> tuple[BaseLimits, bool]:
+        limits = BaseLimits(v_max=options["v_max"], accel=options["accel"], rate=options["rate"],
+                            follow_tau=options["follow_tau"])
+        return limits, options["wheels"] == "encoders"
+
+    @property
+    def parser(self) -> CreateStreamParser:
+        return self.link.parser

@@ -48,12 +48,10 @@ from __future__ import annotations
 
 import struct
 
-from qbot_runtime.config import RobotModelSection
 from qbot_runtime.device_url import DeviceURL
 from qbot_runtime.errors import DeviceInitError
-from qbot_runtime.ports import Clock
 
-from .base_model import BaseLimits, SerialMotorBase
+from .base_model import BaseLimits, SerialWheelLink, SpeedBase
 
 HEADER = b"\xaa\x55"
 BASE_CONTROL = 1
@@ -186,13 +184,16 @@ class KobukiPacketParser:
         return out
 
 
-class KobukiBase(SerialMotorBase):
-    """The Kobuki behind the MotorBase port (see the module docstring for the wire)."""
+BAUDS = (9600, 19200, 38400, 57600, 115200, 230400)
+OPTIONS = ("baud", "timeout", "v_max", "accel", "rate", "wheelbase", "ticks_per_m", "follow_tau")
 
-    def __init__(self, path: str, robot_model: RobotModelSection, clock: Clock | None = None, *,
-                 baud: int = 115200, timeout: float = 1.0, v_max: float = 0.7, accel: float = 1.0,
-                 rate: float = 50.0, wheelbase: float = 0.230, ticks_per_m: float = TICKS_PER_M,
-                 follow_tau: float = 0.25, where: str | None = None):
+
+class KobukiLink(SerialWheelLink):
+    """The Kobuki's serial protocol: Base Control out, Basic Sensor Data in (module docstring)."""
+
+    def __init__(self, path: str, *, baud: int = 115200, timeout: float = 1.0, v_max: float = 0.7,
+                 accel: float = 1.0, rate: float = 50.0, wheelbase: float = 0.230,
+                 ticks_per_m: float = TICKS_PER_M, follow_tau: float = 0.25, where: str | None = None):
         where = where or f"kobuki://{path}"
         for name, value in (("wheelbase", wheelbase), ("ticks_per_m", ticks_per_m)):
             if not value > 0:
@@ -202,19 +203,7 @@ class KobukiBase(SerialMotorBase):
         self.sensors: dict | None = None
         self._prev: tuple[int, int, int] | None = None  # timestamp, left, right
         limits = BaseLimits(v_max=v_max, accel=accel, rate=rate, follow_tau=follow_tau)
-        super().__init__(where, path, baud, robot_model, clock, limits, timeout, follow=True)
-
-    @classmethod
-    def from_url(cls, url: DeviceURL, robot_model: RobotModelSection | None = None,
-                 clock: Clock | None = None) -> "KobukiBase":
-        if robot_model is None:
-            robot_model = RobotModelSection()
-        return cls(url.path, robot_model, clock,
-                   baud=url.option("baud", 115200, int), timeout=url.option("timeout", 1.0, float),
-                   v_max=url.option("v_max", 0.7, float), accel=url.option("accel", 1.0, float),
-                   rate=url.option("rate", 50.0, float), wheelbase=url.option("wheelbase", 0.230, float),
-                   ticks_per_m=url.option("ticks_per_m", TICKS_PER_M, float),
-                   follow_tau=url.option("follow_tau", 0.25, float), where=url.text)
+        super().__init__(where, path, baud, limits, timeout)
 
     def _handshake(self) -> bytes:
         return packet(base_control(0, 0))
@@ -251,3 +240,25 @@ class KobukiBase(SerialMotorBase):
                 "over_current": s.get("over_current"), "packets": self.parser.packets,
                 "bad_checksum": self.parser.bad_checksum, "malformed": self.parser.malformed,
                 "skipped_bytes": self.parser.skipped_bytes}
+
+
+class KobukiBase(SpeedBase):
+    """The Kobuki behind the MotorBase port (see the module docstring for the wire)."""
+
+    link_class = KobukiLink
+
+    @classmethod
+    def url_options(cls, url: DeviceURL) -> dict:
+        opts = cls.common_options(url, OPTIONS, BAUDS, 115200, 0.7, 0.7)
+        opts["wheelbase"] = url.number("wheelbase", 0.230, 0.05, 1.0)
+        opts["ticks_per_m"] = url.number("ticks_per_m", TICKS_PER_M, 0.0, 1e6)
+        return opts
+
+    @classmethod
+    def settings(cls, options: dict) -> tuple[BaseLimits, bool]:
+        return BaseLimits(v_max=options["v_max"], accel=options["accel"], rate=options["rate"],
+                          follow_tau=options["follow_tau"]), True
+
+    @property
+    def parser(self) -> KobukiPacketParser:
+        return self.link.parser

@@ -20,6 +20,7 @@ can add schemes through the entry-point group ``qbot_runtime.devices`` with name
 from __future__ import annotations
 
 import importlib
+import math
 from dataclasses import dataclass, field
 from urllib.parse import parse_qsl, urlsplit
 
@@ -63,6 +64,27 @@ class DeviceURL:
             return kind(raw)
         except (TypeError, ValueError):
             raise DeviceInitError(f"{self.text}: option {name}={raw!r} is not a valid {kind.__name__}") from None
+
+    def number(self, name: str, default, lo: float, hi: float, kind=float, *, lo_open: bool = True):
+        """The option ``name`` as a finite number in ``(lo, hi]`` (``[lo, hi]`` with
+        ``lo_open=False``); ``default`` when absent. DeviceInitError naming the URL, the
+        option and the range otherwise (NaN and inf included)."""
+        value = self.option(name, default, kind)
+        if value is None:
+            return None
+        ok = math.isfinite(value) and (lo < value if lo_open else lo <= value) and value <= hi
+        if not ok:
+            left = "(" if lo_open else "["
+            raise DeviceInitError(f"{self.text}: option {name}={self.options.get(name, value)} "
+                                  f"must be a number in {left}{lo:g}, {hi:g}]")
+        return value
+
+    def check_options(self, known) -> None:
+        """DeviceInitError if the URL has an option not in ``known`` (a typo must not be ignored)."""
+        unknown = sorted(set(self.options) - set(known))
+        if unknown:
+            raise DeviceInitError(f"{self.text}: unknown option(s) {', '.join(unknown)} "
+                                  f"(known: {', '.join(sorted(known))})")
 
 
 def parse_url(text: str) -> DeviceURL:

@@ -94,9 +94,14 @@ class MotorBase(_Port):
     def command(self, tau_left: float, tau_right: float) -> None:
         """Apply wheel torques (N m); finite, already clamped by the caller."""
 
+    def hold(self, tau_left: float, tau_right: float) -> None:
+        """HOLD: apply the torques of u = 0 (no new acceleration). A speed base keeps its
+        set-point off the encoders; by default the same as :meth:`command`."""
+        self.command(tau_left, tau_right)
+
     @abc.abstractmethod
     def stop(self) -> None:
-        """Stop the wheels now."""
+        """Stop the wheels now and keep them stopped until the next command."""
 
     def wheel_speeds(self) -> WheelSpeeds | None:
         """Newest encoder reading, or None if the base has no encoders / nothing new."""

@@ -171,7 +171,7 @@ class RobotRuntime:
         if restart:
             self.restart.clear()
         dec, command = self.supervisor.decide(inp, out, restart)
-        tx = self.node.act(out, command)  # the step fired only if the last mode was RUN
+        tx = self.node.act(out, command, hold=dec.mode is Mode.HOLD)  # the step fired only if the last mode was RUN
         if self.log is not None:
             self.logger.tick(k, inp, out, dec, command, restart, self.node.last_rx, tx)
         timer.mark("io")

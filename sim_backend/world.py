@@ -127,7 +127,7 @@ class World:
             out = node.core.step(inp)
             dec, command = sup.decide(inp, out)
             self.modes[i] = dec.mode
-            tx = node.act(out, command)
+            tx = node.act(out, command, hold=dec.mode is Mode.HOLD)
             if self.loggers:
                 self.loggers[i].tick(self.k, inp, out, dec, command, False, node.last_rx, tx)
             outs.append(out)

@@ -1,0 +1,112 @@
+"""STOP means zero on the wheels, held; HOLD never follows the encoders (issue: the Kobuki
+STOP crept on at the wheels' own speed).
+
+Each base driver runs against its byte-level emulator over a pty; the emulator's wheels
+obey the set-points 50 ms late (:class:`sim_backend.realtime.LaggingWheels`), the way a
+real motor controller lags, and feed the encoders the driver reads back."""
+
+from __future__ import annotations
+
+import time
+
+import pytest
+
+from qbot_runtime.config import RobotModelSection
+from qbot_runtime.device_url import open_device
+from sim_backend.create_emulator import CreateEmulator
+from sim_backend.kobuki_emulator import KobukiEmulator
+from sim_backend.realtime import LaggingWheels
+
+MODEL = RobotModelSection()
+BASES = {
+    "kobuki": (KobukiEmulator, "kobuki://{port}?v_max=0.5&accel=1.0"),
+    "create-encoders": (CreateEmulator, "create://{port}?v_max=0.5&accel=1.0&wheels=encoders"),
+    "create-requested": (CreateEmulator, "create://{port}?v_max=0.5&accel=1.0"),
+}
+
+
+@pytest.fixture(params=sorted(BASES))
+def rig(request):
+    emu_cls, url = BASES[request.param]
+    wheels = LaggingWheels(delay=0.05)
+    emu = emu_cls(wheels.set, wheels.get).start()
+    base = open_device("base", url.format(port=emu.port), robot_model=MODEL)
+    yield base, wheels, emu
+    base.close()
+    emu.close()
+
+
+def drive_for(base, seconds: float, tau=(0.05, 0.05)) -> None:
+    """A 1 kHz control loop commanding constant torques (the driver's own clock)."""
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        base.command(*tau)
+        time.sleep(0.001)
+
+
+def watch(wheels, seconds: float, every: float = 0.005):
+    """(t, commanded, wheel speeds) sampled for ``seconds``."""
+    out, end = [], time.monotonic() + seconds
+    while time.monotonic() < end:
+        out.append((time.monotonic(), wheels.commanded(), wheels.get()))
+        time.sleep(every)
+    return out
+
+
+def test_stop_zeroes_set_point_and_wheels_within_100_ms_and_holds_for_3_s(rig):
+    base, wheels, emu = rig
+    drive_for(base, 1.0)
+    assert min(wheels.get()) > 0.3  # moving fast when the stop comes
+    t_stop = time.monotonic()
+    base.stop()
+    samples = watch(wheels, 3.1)
+    zero = [(t, c, w) for t, c, w in samples if c == (0.0, 0.0) and w == (0.0, 0.0)]
+    assert zero, "the wheels never stopped"
+    t_zero = zero[0][0]
+    assert t_zero - t_stop <= 0.1
+    after = [(c, w) for t, c, w in samples if t >= t_zero]
+    assert all(c == (0.0, 0.0) and w == (0.0, 0.0) for c, w in after), "a set-point crept back after the stop"
+    assert samples[-1][0] - t_zero >= 2.9
+    # the writer kept sending zero at the command rate, not once
+    sent = [w for w in wheels.history if w[0] > t_zero]
+    assert len(sent) >= 2.5 * 50 and all(w[1:] == (0.0, 0.0) for w in sent)
+    # the wheels rolled only what the 50 ms lag lets them: 0.5 m/s x (50 ms + the wire)
+    s_l, s_r = wheels.travel(t_stop)
+    assert 0.0 < 0.5 * (s_l + s_r) < 0.05
+
+
+def test_a_command_after_the_stop_drives_again_from_rest(rig):
+    base, wheels, emu = rig
+    drive_for(base, 0.5)
+    base.stop()
+    watch(wheels, 0.3)
+    assert wheels.get() == (0.0, 0.0)
+    drive_for(base, 0.5)
+    assert min(wheels.commanded()) > 0.05  # the latch is released by a command
+
+
+def test_hold_keeps_the_set_point_off_the_encoders():
+    """A loaded wheel reaches only half its set-point: following the encoders (RUN) drags
+    the set-point down, HOLD keeps it."""
+    wheels = LaggingWheels(delay=0.02, gain=0.5)
+    with KobukiEmulator(wheels.set, wheels.get) as emu:
+        base = open_device("base", f"kobuki://{emu.port}?v_max=0.4&accel=5&follow_tau=0.1", robot_model=MODEL)
+        try:
+            drive_for(base, 1.0, tau=(0.2, 0.2))
+            assert min(wheels.commanded()) > 0.3
+            start, marks = time.monotonic(), {}
+            while time.monotonic() < start + 1.0:
+                base.hold(0.0, 0.0)  # u = 0 on a straight line: zero torque
+                if "early" not in marks and time.monotonic() > start + 0.1:
+                    marks["early"] = wheels.commanded()
+                time.sleep(0.001)
+            held = wheels.commanded()
+            assert min(held) > 0.3 and held == pytest.approx(marks["early"], abs=0.002)
+            end = time.monotonic() + 1.0
+            while time.monotonic() < end:
+                base.command(0.0, 0.0)  # RUN with zero torque: the set-point follows the wheels
+                time.sleep(0.001)
+            followed = wheels.commanded()
+            assert max(followed) < 0.8 * min(held)
+        finally:
+            base.close()
