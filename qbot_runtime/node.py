@@ -38,14 +38,19 @@ class RobotNode:
             self.last_rx.append((payload, msg))
         return TickInput(t, self.mocap.latest(), self.base.wheel_speeds(), self.sensor.read(), messages)
 
-    def act(self, out: TickOutput, command: tuple[float, float] | None, broadcast: bool = True) -> bytes | None:
-        """Command the base (None: stop it) and send the packet of ``out``; returns its bytes."""
+    def act(self, out: TickOutput, command: tuple[float, float] | None, broadcast: bool = True,
+            hold: bool = False) -> bytes | None:
+        """Command the base (None: stop it; ``hold``: the failsafe's HOLD torques) and send
+        the packet of ``out``; returns its bytes."""
         if command is None:
-            if not self.stopped:  # once on entering: a base told to stop every tick floods its link
+            if not self.stopped:  # once on entering: the base itself holds zero (MotorBase.stop)
                 self.base.stop()
                 self.stopped = True
         else:
-            self.base.command(*command)
+            if hold:
+                self.base.hold(*command)
+            else:
+                self.base.command(*command)
             self.stopped = False
         if broadcast and out.broadcast is not None:
             try:
