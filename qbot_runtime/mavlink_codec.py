@@ -43,22 +43,66 @@ into a private temporary directory instead. Generation takes well under a second
 
 Checks on receive, in this order
 --------------------------------
-1. framing, flags, length, message id and CRC -> :class:`MalformedPacket`;
+The cheap ones first, so that a flood of junk or forgeries costs a header check or one
+SHA-256 (in C) per frame; a valid signature also covers the CRC bytes, so the CRC is only
+computed for frames that are genuine or unsigned.
+
+1. framing, flags, length and message id -> :class:`MalformedPacket`; a system id outside
+   ``team`` -> :class:`UnknownSender`;
 2. unsigned frame while a key is set (and ``allow_unsigned`` is false) -> :class:`UnsignedPacket`;
-3. signature (SHA-256 with the key, constant-time compare) -> :class:`BadSignature`;
-4. timestamp not newer than the last one *accepted* on the stream (system id, component id,
-   link id), or a new stream more than ``new_stream_window_s`` behind the local timestamp
-   -> :class:`ReplayedPacket`;
-5. non-finite numbers -> :class:`MalformedPacket`.
+   signature (SHA-256 with the key, constant-time compare) -> :class:`BadSignature`;
+3. CRC -> :class:`MalformedPacket`;
+4. the receiver's own system id -> :class:`OwnIdPacket` (and a conflict record);
+5. with ``max_age_s``: a timestamp more than ``max_age_s`` behind or ahead of the receiver's
+   clock -> :class:`StalePacket`;
+6. timestamp not newer than the last one *accepted* on the stream (system id, component id,
+   link id); or a new stream that starts before this receiver did (:attr:`MavlinkCodec.start`)
+   or more than ``new_stream_window_s`` behind the local timestamp -> :class:`ReplayedPacket`;
+7. a robot id that another link-layer source (``RadioMeta.source``) sent within the last
+   ``rebind_after_s`` -> :class:`ConflictingSender` (and a conflict record);
+8. non-finite numbers -> :class:`MalformedPacket`.
 
-Only a frame that passes all five updates the stream's timestamp. pymavlink's own
-``check_signature`` stores the timestamp *before* it compares the signature, so one forged
-frame with a far-future timestamp would make it refuse the real sender until that time; this
-module checks the signature itself (hashlib) first for that reason. Without a key, signatures
-are neither made nor checked.
+Only a frame that passes all of them updates the stream's timestamp and the id's source.
+pymavlink's own ``check_signature`` stores the timestamp *before* it compares the signature,
+so one forged frame with a far-future timestamp would make it refuse the real sender until
+that time; this module checks the signature itself (hashlib) first for that reason. For the
+same reason the conflict check comes before the stream moves: a second sender with the same
+id and a clock running ahead cannot lock the first one out. Without a key, signatures are
+neither made nor checked (and no timestamp is trusted: rules 5 and 6 need a key).
 
-The codec is not thread-safe; one codec belongs to one control loop. Frames from the codec's
-own system id are decoded like any other (the caller filters them).
+Freshness: what the team relies on
+----------------------------------
+MAVLink signing timestamps are wall-clock time (10 us units since 2015), so the rule is
+*synchronised clocks with a tolerance*: the robots' clocks agree to within ``max_age_s``
+(``security.max_age`` of the robot file, 1 s; NTP or chrony on the lab network keeps them
+within milliseconds), and
+
+- a frame older than ``max_age_s`` by the receiver's clock, or as far in its future, is
+  dropped: a capture replayed later than that is refused whoever receives it;
+- a new stream whose first timestamp is before the receiver started is dropped: a capture
+  replayed to a robot that started after it was recorded is refused at once;
+- on a known stream every timestamp must be newer than the last accepted one.
+
+What is left: a frame recorded after the receiver started, that the receiver never heard
+(out of range, lost), replayed within ``max_age_s`` of its recording, once. The rule costs
+no byte on the air: the 50-byte signed frame already carries the timestamp (a join
+handshake or a session nonce would add bytes to every frame and a protocol to the team).
+With ``max_age_s`` set, outgoing timestamps follow the local clock only (MAVLink would also
+follow the newest timestamp heard, which would carry one robot's clock error to the others).
+
+Identity
+--------
+A robot id belongs to the first link-layer source it was accepted from (an XBee 64-bit
+address, a UDP ``ip:port``). While that source keeps sending, the same id from another
+source is a conflict: dropped, counted in ``counters.conflict`` and recorded in
+:attr:`MavlinkCodec.conflicts` (an :class:`IdConflict` per id: sources and frame counts, first
+and last seen); :meth:`MavlinkCodec.active_conflicts` lists the ids with a recent one. A
+correctly signed frame bearing the receiver's own id is always a conflict (another robot
+configured with the same id, or this robot's frames sent back to it). After
+``rebind_after_s`` of silence from its source an id moves to the new one (a robot restarted
+on another port; counted in ``rebinds``).
+
+The codec is not thread-safe; one codec belongs to one control loop.
 """
 
 from __future__ import annotations
@@ -75,10 +119,10 @@ import shutil
 import struct
 import tempfile
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from types import ModuleType
-from typing import Callable
+from typing import Callable, Iterable
 
 from .errors import ConfigError, PacketError
 from .packets import StateMessage
@@ -96,6 +140,7 @@ _HEADER_LEN = _HEADER.size  # 10
 _CRC_LEN = 2
 _SIG_LEN = 13
 _IFLAG_SIGNED = 0x01
+_MAX_SOURCES = 8  # sources kept per conflict record; more are counted together
 _INT16 = (-32768, 32767)
 
 
@@ -119,9 +164,49 @@ class BadSignature(PacketError):
 
 
 class ReplayedPacket(PacketError):
-    """A correctly signed frame whose timestamp is not newer than its stream's last one."""
+    """A correctly signed frame whose timestamp is not newer than its stream's last one, or
+    a new stream that starts before this receiver did."""
 
     reason = "replayed"
+
+
+class _FromSender(PacketError):
+    """A correctly signed frame refused for who sent it; says which id and link source."""
+
+    def __init__(self, message: str = "", sender: int | None = None, source: str = ""):
+        super().__init__(message)
+        self.sender, self.source = sender, source
+
+
+class StalePacket(_FromSender):
+    """A correctly signed frame whose timestamp is more than ``max_age`` behind (or ahead of)
+    the receiver's clock: a late replay, or clocks that disagree (``age`` in s, > 0 = old)."""
+
+    reason = "stale"
+
+    def __init__(self, message: str = "", sender: int | None = None, source: str = "", age: float = 0.0):
+        super().__init__(message, sender, source)
+        self.age = age
+
+
+class UnknownSender(_FromSender):
+    """A frame from a system id that is not in the team (checked before the signature)."""
+
+    reason = "unknown_sender"
+
+
+class OwnIdPacket(_FromSender):
+    """A frame bearing the receiver's own system id, correctly signed: another robot with the
+    same id, or this robot's own frames sent back to it. Recorded as a conflict."""
+
+    reason = "own_id"
+
+
+class ConflictingSender(_FromSender):
+    """A correctly signed, fresh frame of a robot id that another link-layer source is using:
+    two senders with one id. The first source keeps the id; this one is dropped."""
+
+    reason = "conflict"
 
 
 @dataclass
@@ -132,16 +217,40 @@ class CodecCounters:
     accepted: int = 0
     unsigned_accepted: int = 0  #: unsigned frames let through by ``allow_unsigned``
     malformed: int = 0
+    unknown_sender: int = 0
     unsigned: int = 0
     bad_signature: int = 0
+    own_id: int = 0
+    stale: int = 0
     replayed: int = 0
+    conflict: int = 0
+    rebinds: int = 0  #: a robot id moved to another source after its first one fell silent (not a drop)
 
     @property
     def dropped(self) -> int:
-        return self.malformed + self.unsigned + self.bad_signature + self.replayed
+        return (self.malformed + self.unknown_sender + self.unsigned + self.bad_signature + self.own_id
+                + self.stale + self.replayed + self.conflict)
 
     def as_dict(self) -> dict:
         return {**asdict(self), "dropped": self.dropped}
+
+
+@dataclass
+class IdConflict:
+    """Two link-layer sources heard with one robot id (or anyone heard with the receiver's own).
+
+    Times are the codec's clock (wall seconds since the Unix epoch).
+    """
+
+    sender: int  #: the robot id
+    first_seen: float
+    last_seen: float
+    bound: str  #: the source whose frames are accepted for this id ("" for the receiver's own id)
+    sources: dict = field(default_factory=dict)  #: source -> correctly signed frames heard since the conflict began
+    dropped: int = 0  #: frames refused because of the conflict
+
+    def as_dict(self) -> dict:
+        return {**asdict(self), "sources": dict(self.sources)}
 
 
 # -- key file ----------------------------------------------------------------------------------
@@ -306,18 +415,38 @@ class MavlinkCodec:
         MAVLink component id of outgoing frames, 1..255.
     new_stream_window_s : float or None
         A stream not seen before is accepted only if its timestamp is at most this far
-        behind the local timestamp (MAVLink's rule; 60 s). None: any first timestamp.
+        behind the local timestamp (MAVLink's rule; 60 s) and not before :attr:`start`.
+        None: any first timestamp (tools that read old captures).
+    max_age_s : float or None
+        The freshness rule of a team with synchronised clocks (``security.max_age``): a
+        signed frame whose timestamp is more than this many seconds behind or ahead of this
+        codec's clock is dropped as :class:`StalePacket`, and outgoing timestamps follow the
+        clock alone (not the newest timestamp heard). None (the default): no such rule.
+    team : iterable of int, optional
+        The robot ids of the team; frames of other system ids are dropped before their
+        signature is computed (:class:`UnknownSender`). None: any id.
+    start : float, optional
+        Wall-clock time this receiver started (the clock's reading at construction by
+        default); with ``new_stream_window_s`` set, a new stream must not start before it.
+    rebind_after_s : float
+        A robot id heard from a second link-layer source is a conflict while its first
+        source was heard within this many seconds (1 s); after that the id moves to the new
+        source (a sender that restarted on another port, counted in ``rebinds``).
     dialect : module, optional
         A module from :func:`load_dialect`; loaded (and generated if needed) when omitted.
 
     Attributes
     ----------
     counters : CodecCounters
+    conflicts : dict of int to IdConflict
+        Robot ids heard from two sources, and the receiver's own id heard from anyone.
     """
 
     def __init__(self, system_id: int, key: bytes | None = None, link_id: int = 0,
                  allow_unsigned: bool = False, clock: Callable[[], float] = time.time, *,
-                 component_id: int = 1, new_stream_window_s: float | None = 60.0, dialect=None):
+                 component_id: int = 1, new_stream_window_s: float | None = 60.0,
+                 max_age_s: float | None = None, team: Iterable[int] | None = None,
+                 start: float | None = None, rebind_after_s: float = 1.0, dialect=None):
         if not isinstance(system_id, int) or not 1 <= system_id <= 254:
             raise ConfigError(f"MAVLink system id {system_id!r} outside 1..254")
         if not isinstance(component_id, int) or not 1 <= component_id <= 255:
@@ -328,15 +457,24 @@ class MavlinkCodec:
             key = bytes(key)
             if len(key) != KEY_SIZE:
                 raise ConfigError(f"signing key must be {KEY_SIZE} bytes, got {len(key)}")
+        if max_age_s is not None and not (math.isfinite(max_age_s) and max_age_s > 0):
+            raise ConfigError(f"max_age_s must be a positive number of seconds, got {max_age_s!r}")
+        if not (math.isfinite(rebind_after_s) and rebind_after_s >= 0):
+            raise ConfigError(f"rebind_after_s must be >= 0, got {rebind_after_s!r}")
         self.system_id, self.component_id, self.link_id = system_id, component_id, link_id
         self.key, self.allow_unsigned, self.clock = key, allow_unsigned, clock
         self.new_stream_window = None if new_stream_window_s is None else int(new_stream_window_s * 1e5)
+        self.max_age = None if max_age_s is None else int(max_age_s * 1e5)
+        self.team = None if team is None else frozenset(int(i) for i in team) | {system_id}
+        self.start = self._wall_timestamp() if start is None else self._to_timestamp(start)
+        self.rebind_after = float(rebind_after_s)
         self.counters = CodecCounters()
+        self.conflicts: dict[int, IdConflict] = {}
         self._mod = dialect if dialect is not None else load_dialect()
         self._msg_type = self._mod.mavlink_map[MSG_ID]
         self._unpacker = self._msg_type.unpacker
         self._fields = self._msg_type.ordered_fieldnames
-        self._crc_extra = self._msg_type.crc_extra
+        self._crc_extra = bytes((self._msg_type.crc_extra,))
         self._payload_len = self._unpacker.size
         self._mav = self._mod.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
         if key is not None:
@@ -346,6 +484,7 @@ class MavlinkCodec:
         self._tx_timestamp = 0  # last signing timestamp sent
         self._seen_timestamp = 0  # newest timestamp accepted from anyone
         self._streams: dict[tuple[int, int, int], int] = {}
+        self._bound: dict[int, list] = {}  # robot id -> [source, wall time it was last accepted from]
 
     # -- sizes ---------------------------------------------------------------------------------
     @property
@@ -359,12 +498,26 @@ class MavlinkCodec:
         return _HEADER_LEN + self._payload_len + _CRC_LEN + (_SIG_LEN if self.key is not None else 0)
 
     # -- timestamps ----------------------------------------------------------------------------
-    def _local_timestamp(self) -> int:
-        """Now in signing units (10 us since 2015), never behind what was seen or sent."""
+    @staticmethod
+    def _to_timestamp(unix: float) -> int:
         try:
-            wall = int((float(self.clock()) - SIGNING_EPOCH) * 1e5)
+            return int((float(unix) - SIGNING_EPOCH) * 1e5)
         except (TypeError, ValueError, OverflowError):
-            wall = 0
+            return 0
+
+    def _wall_timestamp(self) -> int:
+        """The clock now in signing units (10 us since 2015)."""
+        try:
+            return self._to_timestamp(self.clock())
+        except Exception:  # noqa: BLE001 - a clock that fails reads as the epoch
+            return 0
+
+    def _local_timestamp(self) -> int:
+        """Now in signing units, never behind what was sent; nor behind what was seen, unless
+        the team's clocks are the reference (``max_age_s`` set)."""
+        wall = self._wall_timestamp()
+        if self.max_age is not None:
+            return max(wall, self._tx_timestamp)
         return max(wall, self._seen_timestamp, self._tx_timestamp)
 
     # -- encode --------------------------------------------------------------------------------
@@ -407,60 +560,86 @@ class MavlinkCodec:
         setattr(self.counters, exc.reason, getattr(self.counters, exc.reason) + 1)
         return exc
 
-    def decode(self, data: bytes) -> StateMessage:
+    def decode(self, data: bytes, source: str = "") -> StateMessage:
         """The :class:`StateMessage` in one frame; ``seq`` is the MAVLink sequence number.
+
+        Parameters
+        ----------
+        data : bytes
+            One frame as received.
+        source : str
+            The link-layer source of the frame (``RadioMeta.source``: an XBee 64-bit address,
+            a UDP ``ip:port``); "" when unknown, which disables the conflict check.
 
         Raises
         ------
-        MalformedPacket, UnsignedPacket, BadSignature, ReplayedPacket
+        MalformedPacket, UnknownSender, UnsignedPacket, BadSignature, OwnIdPacket, StalePacket,
+        ReplayedPacket, ConflictingSender
             (all :class:`PacketError`) after counting the drop in :attr:`counters`.
         """
         try:
             buf = bytes(data)
         except TypeError:
             raise self._drop(MalformedPacket(f"not bytes: {type(data).__name__}")) from None
-        if len(buf) < _HEADER_LEN + 1 + _CRC_LEN:
-            raise self._drop(MalformedPacket(f"frame of {len(buf)} bytes is too short"))
+        n = len(buf)
+        # 1. framing, from the header alone: what a flood of junk costs stops here
+        if n < _HEADER_LEN + 1 + _CRC_LEN:
+            raise self._drop(MalformedPacket(f"frame of {n} bytes is too short"))
         stx, plen, iflags, _cflags, seq, sysid, compid, id_lo, id_hi = _HEADER.unpack_from(buf)
         if stx != _STX:
             raise self._drop(MalformedPacket(f"not a MAVLink 2 frame (start byte 0x{stx:02X})"))
         if iflags & ~_IFLAG_SIGNED:
             raise self._drop(MalformedPacket(f"unknown incompat flags 0x{iflags:02X}"))
-        signed = bool(iflags & _IFLAG_SIGNED)
+        signed = iflags == _IFLAG_SIGNED
         expected = _HEADER_LEN + plen + _CRC_LEN + (_SIG_LEN if signed else 0)
-        if plen == 0 or len(buf) != expected:
-            raise self._drop(MalformedPacket(f"frame of {len(buf)} bytes, its header says {expected}"))
+        if plen == 0 or n != expected:
+            raise self._drop(MalformedPacket(f"frame of {n} bytes, its header says {expected}"))
         msg_id = id_lo | (id_hi << 16)
         if msg_id != MSG_ID:
             raise self._drop(MalformedPacket(f"message id {msg_id} is not QBOT_STATE ({MSG_ID})"))
+        if self.team is not None and sysid not in self.team:
+            raise self._drop(UnknownSender(f"system {sysid} is not in the team", sysid, source))
+        # 2. the signature (one SHA-256 in C; it covers the CRC bytes, so it goes first)
         end = _HEADER_LEN + plen
-        crc = self._mod.x25crc(buf[1:end])
-        crc.accumulate(bytes((self._crc_extra,)))
-        if crc.crc != int.from_bytes(buf[end:end + 2], "little"):
-            raise self._drop(MalformedPacket("CRC mismatch"))
-
-        stream = timestamp = None
+        timestamp = None
         if self.key is not None:
             if not signed:
                 if not self.allow_unsigned:
                     raise self._drop(UnsignedPacket(f"unsigned frame from system {sysid}"))
             else:
                 # signature first: a forged frame must not touch any stream state
-                sig = buf[-6:]
-                good = hashlib.sha256(self.key + buf[:-6]).digest()[:6]
-                if not hmac.compare_digest(sig, good):
+                if not hmac.compare_digest(buf[-6:], hashlib.sha256(self.key + buf[:-6]).digest()[:6]):
                     raise self._drop(BadSignature(f"bad signature on a frame from system {sysid}"))
-                link = buf[-13]
                 timestamp = int.from_bytes(buf[-12:-6], "little")
-                stream = (sysid, compid, link)
-                last = self._streams.get(stream)
-                if last is not None:
-                    if timestamp <= last:
-                        raise self._drop(ReplayedPacket(
-                            f"timestamp {timestamp} not after {last} on stream {stream}"))
-                elif (self.new_stream_window is not None
-                      and timestamp + self.new_stream_window < self._local_timestamp()):
+        crc = self._mod.x25crc(buf[1:end])
+        crc.accumulate(self._crc_extra)
+        if crc.crc != int.from_bytes(buf[end:end + 2], "little"):
+            raise self._drop(MalformedPacket("CRC mismatch"))
+        # 3. who and when: own id, freshness, replay, two sources for one id
+        if sysid == self.system_id:
+            self._conflict(sysid, source, "")
+            raise self._drop(OwnIdPacket(f"a frame bearing this robot's own id {sysid} (from {source or 'an unknown source'})",
+                                         sysid, source))
+        stream = None
+        if timestamp is not None:
+            if self.max_age is not None:
+                age = self._wall_timestamp() - timestamp
+                if abs(age) > self.max_age:
+                    raise self._drop(StalePacket(
+                        f"frame of system {sysid} is {age / 1e5:+.3f} s old, beyond max_age "
+                        f"{self.max_age / 1e5:g} s", sysid, source, age / 1e5))
+            stream = (sysid, compid, buf[-13])
+            last = self._streams.get(stream)
+            if last is not None:
+                if timestamp <= last:
+                    raise self._drop(ReplayedPacket(f"timestamp {timestamp} not after {last} on stream {stream}"))
+            elif self.new_stream_window is not None:
+                if timestamp < self.start:
+                    raise self._drop(ReplayedPacket(f"new stream {stream} starts before this receiver did"))
+                if timestamp + self.new_stream_window < self._local_timestamp():
                     raise self._drop(ReplayedPacket(f"new stream {stream} starts with an old timestamp"))
+        if source:
+            self._check_source(sysid, source)
 
         payload = buf[_HEADER_LEN:end][:self._payload_len].ljust(self._payload_len, b"\0")
         values = dict(zip(self._fields, self._unpacker.unpack(payload)))
@@ -468,12 +647,66 @@ class MavlinkCodec:
         if not all(math.isfinite(v) for v in (*position, *estimate)):
             raise self._drop(MalformedPacket(f"non-finite state from system {sysid}"))
 
-        if stream is not None:  # accepted: now the stream may move on
+        # accepted: now the stream and the id's source may move on
+        if stream is not None:
             self._streams[stream] = timestamp
             self._seen_timestamp = max(self._seen_timestamp, timestamp)
+        if source:
+            self._accept_source(sysid, source)
         if self.key is not None and not signed:
             self.counters.unsigned_accepted += 1
         self.counters.accepted += 1
         return StateMessage(sysid, values["time_boot_ms"] / 1000.0, position,
                             (values["vx"] / 1000.0, values["vy"] / 1000.0), estimate,
                             values["events"], seq)
+
+    # -- one id, one source --------------------------------------------------------------------
+    def _now(self) -> float:
+        try:
+            return float(self.clock())
+        except Exception:  # noqa: BLE001
+            return 0.0
+
+    def _conflict(self, sysid: int, source: str, bound: str) -> IdConflict:
+        """Record a frame of ``sysid`` from ``source`` that conflicts with ``bound``."""
+        now = self._now()
+        rec = self.conflicts.get(sysid)
+        if rec is None:
+            rec = self.conflicts[sysid] = IdConflict(sysid, now, now, bound)
+            if bound:
+                rec.sources[bound] = 0
+        key = source if source in rec.sources or len(rec.sources) < _MAX_SOURCES else "(others)"
+        rec.sources[key] = rec.sources.get(key, 0) + 1
+        rec.last_seen = now
+        rec.dropped += 1
+        return rec
+
+    def _check_source(self, sysid: int, source: str) -> None:
+        bound = self._bound.get(sysid)
+        if bound is None or bound[0] == source:
+            return
+        if self._now() - bound[1] > self.rebind_after:
+            return  # its first source fell silent: _accept_source moves the id
+        self._conflict(sysid, source, bound[0])
+        raise self._drop(ConflictingSender(
+            f"system {sysid} from {source}, while {bound[0]} sends with that id", sysid, source))
+
+    def _accept_source(self, sysid: int, source: str) -> None:
+        now = self._now()
+        bound = self._bound.get(sysid)
+        if bound is None:
+            self._bound[sysid] = [source, now]
+            return
+        if bound[0] != source:
+            self.counters.rebinds += 1
+            bound[0] = source
+        bound[1] = now
+        rec = self.conflicts.get(sysid)
+        if rec is not None:
+            rec.sources[source] = rec.sources.get(source, 0) + 1
+            rec.bound = source
+
+    def active_conflicts(self, within_s: float = 5.0) -> list[int]:
+        """Robot ids with a conflicting frame in the last ``within_s`` seconds, sorted."""
+        now = self._now()
+        return sorted(i for i, rec in self.conflicts.items() if now - rec.last_seen <= within_s)

@@ -15,8 +15,9 @@ from hypothesis import strategies as st
 
 from qbot_runtime.errors import ConfigError, PacketError
 from qbot_runtime.mavlink_codec import (
-    DIALECT_XML, MSG_ID, SIGNING_EPOCH, BadSignature, MalformedPacket, MavlinkCodec,
-    ReplayedPacket, UnsignedPacket, default_cache_dir, load_dialect, load_key,
+    DIALECT_XML, MSG_ID, SIGNING_EPOCH, BadSignature, ConflictingSender, MalformedPacket, MavlinkCodec,
+    OwnIdPacket, ReplayedPacket, StalePacket, UnknownSender, UnsignedPacket, default_cache_dir, load_dialect,
+    load_key,
 )
 from qbot_runtime.neighbour_table import NeighbourTable
 from qbot_runtime.packets import StateMessage
@@ -222,12 +223,164 @@ def test_streams_and_new_stream_window(dialect):
     b = codec(dialect, 2, wall=Wall(T0), link_id=1).encode(state(sender=2))
     c = codec(dialect, 3, wall=Wall(T0)).encode(state(sender=3))
     assert [rx.decode(f).sender for f in (a, b, c)] == [2, 2, 3]
-    # a new stream may start at most 60 s behind the local time
+    # a new stream may start at most 60 s behind the local time (for a receiver that has
+    # been running longer than that), and never before the receiver started
+    early = codec(dialect, 1, wall=Wall(T0), start=T0 - 300.0)
     old = codec(dialect, 4, wall=Wall(T0 - 120.0)).encode(state(sender=4))
-    with pytest.raises(ReplayedPacket, match="new stream"):
-        rx.decode(old)
-    assert rx.decode(codec(dialect, 4, wall=Wall(T0 - 30.0)).encode(state(sender=4))).sender == 4
+    with pytest.raises(ReplayedPacket, match="old timestamp"):
+        early.decode(old)
+    assert early.decode(codec(dialect, 4, wall=Wall(T0 - 30.0)).encode(state(sender=4))).sender == 4
+    with pytest.raises(ReplayedPacket, match="before this receiver"):
+        rx.decode(codec(dialect, 4, wall=Wall(T0 - 30.0)).encode(state(sender=4)))
     assert codec(dialect, 1, wall=Wall(T0), new_stream_window_s=None).decode(old).sender == 4
+
+
+# -- freshness, own id, two senders with one id (issue 9, items 4 and 5) ------------------------
+def test_a_capture_replayed_to_a_robot_started_after_it_is_refused(dialect):
+    """Robot 2's frames recorded over 1 s and sent again 1.5 to 14 s later, after robot 2
+    exited, to a robot 1 started after the recording: none is taken as a neighbour."""
+    wall = Wall(T0)
+    robot2 = codec(dialect, 2, wall=wall)
+    capture = []
+    for i in range(100):
+        wall.t = T0 + i * 0.01
+        capture.append(robot2.encode(state(sender=2, seq=i)))
+    for delay in (1.5, 4.0, 14.0):
+        rx = codec(dialect, 1, wall=Wall(T0 + 1.0 + delay))  # started after the capture
+        for frame in capture:
+            with pytest.raises(ReplayedPacket, match="before this receiver"):
+                rx.decode(frame, "0013A20040000099")
+        assert rx.counters.accepted == 0 and rx.counters.replayed == len(capture)
+    # control: the same frames reach a receiver that was already running when they were sent
+    live = codec(dialect, 1, wall=Wall(T0 + 0.5), start=T0 - 1.0)
+    assert [live.decode(f).seq for f in capture[:3]] == [0, 1, 2]
+
+
+def test_max_age_refuses_old_and_future_frames_and_costs_no_bytes(dialect):
+    wall = Wall(T0)
+    tx = codec(dialect, 2, wall=wall, max_age_s=0.5)
+    rx_wall = Wall(T0)
+    rx = codec(dialect, 1, wall=rx_wall, max_age_s=0.5, start=T0 - 10.0)
+    frames = [tx.encode(state(sender=2, seq=i)) for i in range(4)]
+    assert len(frames[0]) == 50  # the rule reads the signing timestamp the frame already has
+    rx_wall.t = T0 + 0.4
+    assert rx.decode(frames[0]).seq == 0  # 0.4 s old: fresh enough
+    rx_wall.t = T0 + 0.6
+    with pytest.raises(StalePacket) as info:
+        rx.decode(frames[1], "10.0.0.2:15500")
+    assert info.value.sender == 2 and info.value.source == "10.0.0.2:15500"
+    assert info.value.age == pytest.approx(0.6, abs=1e-4)
+    rx_wall.t = T0 - 0.6  # the receiver's clock 0.6 s behind the sender's
+    with pytest.raises(StalePacket, match=r"-0\.6"):
+        rx.decode(frames[2])
+    rx_wall.t = T0
+    assert rx.decode(frames[3]).seq == 3
+    assert (rx.counters.accepted, rx.counters.stale, rx.counters.replayed) == (2, 2, 0)
+    # a stale frame changes nothing: the stream is where the last accepted frame left it
+    assert rx.decode(tx.encode(state(sender=2, seq=4))).seq == 4
+
+
+def test_with_max_age_outgoing_timestamps_follow_the_clock_not_what_was_heard(dialect):
+    """A teammate whose clock runs 0.9 s ahead must not drag this robot's timestamps ahead
+    (which would take them past max_age for a third robot whose clock is right)."""
+    ahead = codec(dialect, 2, wall=Wall(T0 + 0.9), max_age_s=1.0)
+    for max_age, expect in ((1.0, T0), (None, T0 + 0.9)):
+        me = codec(dialect, 1, wall=Wall(T0), max_age_s=max_age, start=T0 - 1.0)
+        me.decode(ahead.encode(state(sender=2)))
+        stamp = int.from_bytes(me.encode(state(sender=1))[-12:-6], "little")
+        assert stamp == pytest.approx(int((expect - SIGNING_EPOCH) * 1e5), abs=2)
+
+
+def test_frames_bearing_the_receivers_own_id_never_pass(dialect):
+    wall = Wall(T0)
+    me = codec(dialect, 1, wall=wall)
+    mine = [me.encode(state(sender=1, seq=i)) for i in range(200)]
+    rx = codec(dialect, 1, wall=Wall(T0 + 0.001), start=T0 - 1.0)  # a robot with the same id
+    for frame in mine:
+        with pytest.raises(OwnIdPacket):
+            rx.decode(frame, "0013A20040000005")
+    assert rx.counters.own_id == 200 and rx.counters.accepted == 0
+    rec = rx.conflicts[1]
+    assert rec.sources == {"0013A20040000005": 200} and rec.bound == "" and rec.dropped == 200
+    assert rx.active_conflicts() == [1]
+    # a forged frame with the own id is only a bad signature, and no conflict
+    forged = codec(dialect, 1, key=OTHER_KEY).encode(state(sender=1))
+    quiet = codec(dialect, 1)
+    with pytest.raises(BadSignature):
+        quiet.decode(forged, "somewhere")
+    assert quiet.conflicts == {} and quiet.counters.own_id == 0
+    # without a key (bench mode) the own id is refused all the same
+    with pytest.raises(OwnIdPacket):
+        codec(dialect, 1, key=None).decode(codec(dialect, 1, key=None).encode(state(sender=1)))
+
+
+def test_two_senders_with_one_id_the_second_is_dropped_and_recorded(dialect):
+    wall = Wall(T0)
+    first, second = codec(dialect, 2, wall=wall), codec(dialect, 2, wall=wall)
+    rx = codec(dialect, 1, wall=wall, start=T0 - 1.0)
+    got, refused = [], []
+    for i in range(40):  # interleaved, 5 ms apart, each at its own place
+        wall.t = T0 + i * 0.005
+        sender, src, pos = (first, "0013A20040000002", (1.0, 1.0)) if i % 2 == 0 else \
+            (second, "0013A200400000F2", (1.7, 1.0))
+        try:
+            got.append(rx.decode(sender.encode(state(sender=2, seq=i, pos=pos)), src))
+        except ConflictingSender as exc:
+            refused.append((exc.sender, exc.source))
+    assert len(got) == 20 and all(m.position == (1.0, 1.0) for m in got)  # no jumping ghost
+    assert refused == [(2, "0013A200400000F2")] * 20
+    rec = rx.conflicts[2]
+    assert rec.bound == "0013A20040000002" and rec.dropped == 20
+    assert rec.sources == {"0013A20040000002": 19, "0013A200400000F2": 20}  # counted from the first conflict
+    assert rec.first_seen == pytest.approx(T0 + 0.005) and rec.last_seen == pytest.approx(T0 + 0.195)
+    assert rx.counters.conflict == 20 and rx.counters.accepted == 20
+    # the first sender falls silent for longer than rebind_after_s: the id moves (a restart)
+    wall.t += 1.5
+    assert rx.decode(second.encode(state(sender=2, seq=99)), "0013A200400000F2").seq == 99
+    assert rx.counters.rebinds == 1 and rx.active_conflicts(within_s=1.0) == []
+    assert rx.active_conflicts(within_s=5.0) == [2]
+    wall.t += 0.01
+    with pytest.raises(ConflictingSender):  # and now the old source is the intruder
+        rx.decode(first.encode(state(sender=2, seq=100)), "0013A20040000002")
+
+
+def test_a_second_sender_ahead_in_time_cannot_lock_out_the_first(dialect):
+    """The conflict check comes before the stream's timestamp moves: a second sender whose
+    clock runs ahead does not make the first one's frames look replayed."""
+    wall = Wall(T0)
+    first = codec(dialect, 2, wall=wall)
+    ahead = codec(dialect, 2, wall=Wall(T0 + 30.0))
+    rx = codec(dialect, 1, wall=wall, start=T0 - 1.0)
+    assert rx.decode(first.encode(state(sender=2, seq=0)), "a").seq == 0
+    with pytest.raises(ConflictingSender):
+        rx.decode(ahead.encode(state(sender=2, seq=1)), "b")
+    wall.t += 0.01
+    assert rx.decode(first.encode(state(sender=2, seq=2)), "a").seq == 2
+    assert rx.counters.replayed == 0
+    # control: without sources the codec cannot tell them apart, and the stream does move
+    blind = codec(dialect, 1, wall=wall, start=T0 - 1.0)
+    blind.decode(ahead.encode(state(sender=2, seq=3)))
+    wall.t += 0.01
+    with pytest.raises(ReplayedPacket):
+        blind.decode(first.encode(state(sender=2, seq=4)))
+
+
+def test_cheap_checks_come_first(dialect):
+    """Junk and strangers cost a header check; a forged frame one SHA-256, before the CRC."""
+    rx = codec(dialect, 1, team=(1, 2, 3))
+    stranger = codec(dialect, 99, key=OTHER_KEY).encode(state(sender=99))
+    with pytest.raises(UnknownSender):
+        rx.decode(stranger)
+    forged = bytearray(codec(dialect, 2, key=OTHER_KEY).encode(state(sender=2)))
+    forged[35] ^= 0xFF  # a CRC that is wrong as well
+    with pytest.raises(BadSignature):
+        rx.decode(bytes(forged))
+    c = rx.counters
+    assert (c.unknown_sender, c.bad_signature, c.malformed) == (1, 1, 0)
+    good = codec(dialect, 3).encode(state(sender=3))
+    assert rx.decode(good).sender == 3
+    with pytest.raises(ConfigError):
+        MavlinkCodec(1, key=KEY, max_age_s=0.0, dialect=dialect)
 
 
 def _resign(frame: bytes, key=KEY) -> bytes:
