@@ -13,6 +13,7 @@ One file per robot (``robot1.yaml``)::
     security:
       key_file: team.key                  # 32-byte MAVLink 2 signing key, relative to this file
       allow_unsigned: false
+      max_age: 1.0                        # s; packets older (or newer) than this are dropped
 
 Loading is as strict as the scenario's: one ConfigError naming the file, key and reason,
 before any device is opened.
@@ -20,6 +21,7 @@ before any device is opened.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -43,6 +45,7 @@ class SecuritySection:
     key_file: str | None = key(None, "32-byte MAVLink 2 signing key file, relative to the robot file; null = unsigned")
     allow_unsigned: bool = key(False, "accept unsigned packets (only for benches without a key)")
     link_id: int = key(0, "MAVLink 2 signing link id of this robot's radio", (lambda v: 0 <= v <= 255, "must be in 0..255"))
+    max_age: float | None = key(1.0, "freshness rule, s: a signed packet whose timestamp is more than this behind or ahead of this robot's clock is dropped (the team's clocks must agree to within it; NTP/chrony); null = off", (lambda v: math.isfinite(v) and v > 0, "must be a positive number of seconds"))
 
 
 @dataclass(frozen=True)
