@@ -18,7 +18,8 @@ Multicast (the default way, any number of robots and processes, one host or a LA
 ``host:port`` is the group and UDP port. Options: ``ttl`` (0..255, default 0: datagrams
 never leave this host; set 1 for a LAN), ``iface`` (IPv4 address of the local interface
 used for ``IP_MULTICAST_IF`` and for the group membership, default 0.0.0.0 = the kernel's
-choice), ``max_payload`` (1..65507, default 84), ``rcvbuf`` (socket receive buffer, bytes).
+choice), ``max_payload`` (1..65507, default 84), ``rcvbuf`` (socket receive buffer, bytes,
+default 32768: see Floods), ``max_batch`` (datagrams one poll reads at most, default 64).
 The receive socket is bound to ``group:port`` with ``SO_REUSEADDR``/``SO_REUSEPORT`` so
 several processes on one host share the group; ``IP_MULTICAST_LOOP`` stays on for them.
 
@@ -28,7 +29,9 @@ Unicast, when multicast is not available::
 
 ``host:port`` is this robot's own address (a specific IPv4 address, not 0.0.0.0) and every
 frame is sent once to each peer. No broadcast address is ever used (``SO_BROADCAST`` is not
-set, so the kernel refuses one).
+set, so the kernel refuses one). A peer sends from its own ``host:port`` (one socket sends
+and receives), so a datagram from an address that is not a peer is dropped as soon as it is
+read (counted as ``errors["not_a_peer"]``).
 
 Own frames
 ----------
@@ -44,9 +47,20 @@ Timing
 ------
 Both sockets are non-blocking. :meth:`send` never waits: a frame the kernel cannot take at
 once (``EAGAIN``) or cannot route is dropped and counted in ``counters.dropped`` and
-``counters.errors``. :meth:`poll` reads whatever is queued (at most ``max_batch`` datagrams
-a call, 4096) and returns at once; no thread is needed. Receive times come from the clock
-passed to :meth:`from_url` / the constructor (``time.monotonic`` by default).
+``counters.errors``. :meth:`poll` reads what is queued, at most ``limit`` datagrams (the
+caller's budget, see :class:`~qbot_runtime.node.RobotNode`) and at most ``max_batch``, and
+returns at once; no thread is needed. Receive times come from the clock passed to
+:meth:`from_url` / the constructor (``time.monotonic`` by default).
+
+Floods
+------
+Whatever the sender does, one poll costs at most ``limit`` reads (about 1 us each). What is
+not read waits in the kernel's receive queue; its small default size (``rcvbuf`` 32768
+bytes, which the kernel doubles: about 78 datagrams of this size) makes the kernel drop the
+excess of a flood before anything of this process sees it, and keeps what is read fresh.
+Where the kernel offers ``SO_RXQ_OVFL`` (Linux) those drops are counted too:
+:attr:`UdpRadio.kernel_drops` and ``errors["kernel_drops"]`` (the count the kernel attached
+to the last datagram read, so it lags by the datagrams still queued).
 """
 
 from __future__ import annotations
@@ -56,6 +70,8 @@ import errno
 import hashlib
 import ipaddress
 import socket
+import struct
+import sys
 import time
 from typing import Callable
 
@@ -65,9 +81,14 @@ from qbot_runtime.ports import Clock, Radio, RadioCounters, RadioMeta
 
 _UDP_MAX = 65507
 _RECV_BUF = 65536
-_OPTIONS_MC = {"ttl", "iface", "max_payload", "rcvbuf"}
-_OPTIONS_UC = {"peers", "max_payload", "rcvbuf"}
+_OPTIONS_MC = {"ttl", "iface", "max_payload", "rcvbuf", "max_batch"}
+_OPTIONS_UC = {"peers", "max_payload", "rcvbuf", "max_batch"}
 _RECENT = 64
+DEFAULT_RCVBUF = 32768
+DEFAULT_MAX_BATCH = 64
+#: the kernel's drop count on received datagrams (Linux; Python has no constant for it)
+SO_RXQ_OVFL = getattr(socket, "SO_RXQ_OVFL", 40 if sys.platform.startswith("linux") else None)
+_DROPS = struct.Struct("=I")
 
 
 def _ipv4(text: str, what: str, url: str) -> ipaddress.IPv4Address:
@@ -114,8 +135,10 @@ class UdpRadio(Radio):
         Unicast mode: where every frame goes. Required when ``host`` is not multicast.
     max_payload : int
         Largest frame, bytes (84).
-    rcvbuf : int, optional
-        ``SO_RCVBUF`` of the receive socket.
+    rcvbuf : int
+        ``SO_RCVBUF`` of the receive socket (32768; the kernel doubles it).
+    max_batch : int
+        Datagrams one :meth:`poll` reads at most (64).
     clock : Clock or callable, optional
         Time source for :class:`~qbot_runtime.ports.RadioMeta` ``t``.
 
@@ -123,15 +146,18 @@ class UdpRadio(Radio):
     ----------
     counters : RadioCounters
         ``sent`` / ``received`` frames, ``dropped`` frames not sent, ``errors`` by reason
-        (``EAGAIN`` and other errno names on send; ``oversize``, errno names on receive).
+        (``EAGAIN`` and other errno names on send; ``oversize``, ``not_a_peer``,
+        ``kernel_drops``, errno names on receive).
     echoes : int
         Own frames looped back and filtered.
+    kernel_drops : int or None
+        Datagrams the kernel dropped because the receive queue was full (``SO_RXQ_OVFL``);
+        None where the kernel does not tell.
     """
 
-    max_batch = 4096
-
     def __init__(self, host: str, port: int, *, ttl: int = 0, iface: str = "0.0.0.0",
-                 peers=None, max_payload: int = 84, rcvbuf: int | None = None, clock=None):
+                 peers=None, max_payload: int = 84, rcvbuf: int = DEFAULT_RCVBUF,
+                 max_batch: int = DEFAULT_MAX_BATCH, clock=None):
         url = f"udp://{host}:{port}"
         addr = _ipv4(host, "host", url)
         if not isinstance(port, int) or not 1 <= port <= 65535:
@@ -140,6 +166,8 @@ class UdpRadio(Radio):
             raise DeviceInitError(f"{url}: max_payload={max_payload!r} outside 1..{_UDP_MAX}")
         if rcvbuf is not None and (not isinstance(rcvbuf, int) or rcvbuf <= 0):
             raise DeviceInitError(f"{url}: rcvbuf={rcvbuf!r} must be a positive integer")
+        if not isinstance(max_batch, int) or max_batch < 1:
+            raise DeviceInitError(f"{url}: max_batch={max_batch!r} must be a positive integer")
         self.multicast = addr.is_multicast
         if self.multicast:
             if peers:
@@ -156,9 +184,13 @@ class UdpRadio(Radio):
                 raise DeviceInitError(f"{url}: {host} is not a multicast group; give peers=ip:port,...")
         self.host, self.port, self.ttl, self.iface = str(addr), port, ttl, iface
         self._max_payload = max_payload
+        self.max_batch = max_batch
         self._now = _time_source(clock)
         self.counters = RadioCounters()
         self.echoes = 0
+        self.kernel_drops: int | None = None
+        self._cmsg = 0  # ancillary buffer size for the drop count; 0 = recvfrom
+        self._sources: dict = {}  # (ip, port) -> "ip:port", so a flood does not format strings
         self._recent = collections.deque(maxlen=_RECENT)
         self._closed = False
         self._rx = self._tx = None
@@ -176,6 +208,14 @@ class UdpRadio(Radio):
             self.close()
             raise
         self._own = self._tx.getsockname()
+        self._peers = None if self.multicast else frozenset(self.destinations)
+        if SO_RXQ_OVFL is not None:
+            try:
+                self._rx.setsockopt(socket.SOL_SOCKET, SO_RXQ_OVFL, 1)
+                self._cmsg = socket.CMSG_SPACE(_DROPS.size)
+                self.kernel_drops = 0
+            except OSError:
+                pass
 
     # -- opening ----------------------------------------------------------------------------
     def _open_multicast(self, rcvbuf):
@@ -226,7 +266,8 @@ class UdpRadio(Radio):
         return cls(url.host, url.port, ttl=url.option("ttl", 0, int),
                    iface=url.option("iface", "0.0.0.0"), peers=peers,
                    max_payload=url.option("max_payload", 84, int),
-                   rcvbuf=url.option("rcvbuf", None, int), clock=clock)
+                   rcvbuf=url.option("rcvbuf", DEFAULT_RCVBUF, int),
+                   max_batch=url.option("max_batch", DEFAULT_MAX_BATCH, int), clock=clock)
 
     # -- the port ---------------------------------------------------------------------------
     @property
@@ -284,31 +325,60 @@ class UdpRadio(Radio):
             return hashlib.blake2b(data, digest_size=8).digest() in self._recent
         return False
 
-    def poll(self) -> list[tuple[bytes, RadioMeta]]:
-        """Every frame queued since the last poll, oldest first; returns at once."""
+    def poll(self, limit: int | None = None) -> list[tuple[bytes, RadioMeta]]:
+        """Frames queued since the last poll, oldest first, at most ``limit`` (and at most
+        :attr:`max_batch`) datagrams read; returns at once. What is not read stays queued in
+        the kernel, which drops what does not fit (see Floods in the module docstring)."""
         if self._closed:
             return []
+        reads = self.max_batch if limit is None else max(0, min(int(limit), self.max_batch))
         out = []
         t = None
-        for _ in range(self.max_batch):
+        rx, cmsg, peers, sources = self._rx, self._cmsg, self._peers, self._sources
+        drops = None
+        for _ in range(reads):
             try:
-                data, src = self._rx.recvfrom(_RECV_BUF)
+                if cmsg:
+                    data, anc, _flags, src = rx.recvmsg(_RECV_BUF, cmsg)
+                    if anc:
+                        drops = anc
+                else:
+                    data, src = rx.recvfrom(_RECV_BUF)
             except (BlockingIOError, InterruptedError):
                 break
             except OSError as exc:  # e.g. ECONNREFUSED reported after a unicast send
                 self._count("rx_" + errno.errorcode.get(exc.errno, "OSError"))
                 continue
-            if self._is_own(data, src[:2]):
+            src = src[:2]
+            if self._is_own(data, src):
                 self.echoes += 1
+                continue
+            if peers is not None and src not in peers:
+                self._count("not_a_peer")
                 continue
             if len(data) > self._max_payload:
                 self._count("oversize")
                 continue
             if t is None:
                 t = float(self._now())
-            self.counters.received += 1
-            out.append((data, RadioMeta(t, f"{src[0]}:{src[1]}")))
+            source = sources.get(src)
+            if source is None:
+                if len(sources) > 1024:  # spoofed sources must not grow this without bound
+                    sources.clear()
+                source = sources[src] = f"{src[0]}:{src[1]}"
+            out.append((data, RadioMeta(t, source)))
+        self.counters.received += len(out)
+        if drops is not None:
+            self._note_drops(drops)
         return out
+
+    def _note_drops(self, ancillary) -> None:
+        for level, kind, value in ancillary:
+            if level == socket.SOL_SOCKET and kind == SO_RXQ_OVFL and len(value) >= _DROPS.size:
+                (n,) = _DROPS.unpack_from(value)
+                if self.kernel_drops is None or n > self.kernel_drops:
+                    self.kernel_drops = n
+                    self.counters.errors["kernel_drops"] = n
 
     def close(self) -> None:
         """Close the sockets (leaving the group). Idempotent."""

@@ -12,6 +12,7 @@ mode           api2        ``api1`` (AP=1) or ``api2`` (AP=2, escaped)
 protocol       zigbee      ``zigbee`` (frames 0x10/0x8B/0x90) or ``802.15.4`` (0x01/0x89/0x80/0x81)
 open_timeout   2.0         seconds to wait for the module to answer its AT queries on open
 tx_queue       64          frames waiting for the serial line; beyond that send() drops
+rx_queue       256         received frames waiting for poll(); beyond that the oldest drop
 =============  ==========  ===========================================================
 
 Wire format
@@ -39,7 +40,13 @@ Threads
 A reader thread reads whatever the port holds (50 ms read timeout), feeds a streaming
 :class:`~qbot_runtime.wire.xbee_frames.FrameParser` and files the frames; a writer thread drains a bounded
 queue onto the line (1 s write timeout). :meth:`send` and :meth:`poll` only touch in-memory
-queues. Both threads are daemons; :meth:`close` lets the writer drain its queue (for at most
+queues. The receive queue holds ``rx_queue`` frames; when it is full the oldest frame is
+dropped (``counters.rx_overflow``), and :meth:`poll` hands out at most ``limit`` frames a call
+(the caller's budget), oldest first, leaving the rest queued. A flood on the air is bounded by
+the serial line before it gets here: at 115200 baud the module passes at most 11.5 kB/s,
+about 600 of the smallest receive frames a second, which the parser (Python, about 0.2 us a
+byte) and a budget of one frame per tick at 1 kHz both keep up with, so the queue stays
+short and every frame beyond it is counted. Both threads are daemons; :meth:`close` lets the writer drain its queue (for at most
 0.5 s), joins both and closes the port, and is idempotent. An I/O failure of the port (device unplugged) stops
 the threads and makes the next send() or poll() raise DeviceIOError.
 
@@ -57,6 +64,7 @@ on pyserial; digi-xbee serves the tests as an independent check of the codec and
 
 from __future__ import annotations
 
+import collections
 import queue
 import threading
 import time
@@ -74,12 +82,12 @@ _PROTOCOLS = ("zigbee", "802.15.4")
 _MODES = {"api1": 1, "api2": 2, "1": 1, "2": 2}
 _DEFAULT_NP = {"zigbee": 84, "802.15.4": 100}
 _OPEN_QUERIES = ("AP", "VR", "HV", "SH", "SL", "NP", "NI", "MY")
-_URL_OPTIONS = {"baud", "mode", "protocol", "open_timeout", "tx_queue"}
+_URL_OPTIONS = {"baud", "mode", "protocol", "open_timeout", "tx_queue", "rx_queue"}
 _READ_TIMEOUT = 0.05
 _WRITE_TIMEOUT = 1.0
 _JOIN_TIMEOUT = 3.0
 _DRAIN_TIMEOUT = 0.5  # close(): time left to write what is still queued
-_RX_LIMIT = 4096
+DEFAULT_RX_QUEUE = 256
 
 
 class PayloadTooLarge(PacketError):
@@ -116,7 +124,7 @@ class XBeeCounters(RadioCounters):
     junk_bytes: int = 0
     malformed: int = 0  #: checksum fine but too short for its frame type
     other_frames: int = 0  #: frames of types the driver does not use (e.g. 0x8A modem status)
-    rx_overflow: int = 0  #: received frames discarded because poll() was not called
+    rx_overflow: int = 0  #: received frames discarded because the receive queue (rx_queue) was full
 
     @property
     def tx_failures(self) -> int:
@@ -140,6 +148,8 @@ class XBeeRadio(Radio):
         Seconds to wait for answers to the AT queries on open.
     tx_queue : int
         Frames the writer queue holds before send() starts dropping.
+    rx_queue : int
+        Received frames kept for poll(); when full, the oldest is dropped (``rx_overflow``).
     clock : object, optional
         Anything with ``now()`` (a :class:`~qbot_runtime.ports.Clock`), or a callable; used for
         the receive time in :class:`~qbot_runtime.ports.RadioMeta`. Default ``time.monotonic``.
@@ -153,13 +163,13 @@ class XBeeRadio(Radio):
     """
 
     def __init__(self, port: str, *, baud: int = 115200, api_mode: int = 2, protocol: str = "zigbee",
-                 open_timeout: float = 2.0, tx_queue: int = 64, clock=None):
+                 open_timeout: float = 2.0, tx_queue: int = 64, rx_queue: int = DEFAULT_RX_QUEUE, clock=None):
         if api_mode not in (1, 2):
             raise DeviceInitError(f"xbee radio {port}: API mode must be 1 or 2, not {api_mode!r}")
         if protocol not in _PROTOCOLS:
             raise DeviceInitError(f"xbee radio {port}: protocol must be zigbee or 802.15.4, not {protocol!r}")
-        if not open_timeout > 0 or int(tx_queue) < 1:
-            raise DeviceInitError(f"xbee radio {port}: open_timeout and tx_queue must be positive")
+        if not open_timeout > 0 or int(tx_queue) < 1 or int(rx_queue) < 1:
+            raise DeviceInitError(f"xbee radio {port}: open_timeout, tx_queue and rx_queue must be positive")
         self.port, self.baud, self.api_mode, self.protocol = port, int(baud), api_mode, protocol
         self.counters = XBeeCounters()
         if clock is None:
@@ -168,7 +178,8 @@ class XBeeRadio(Radio):
             self._now = clock.now if hasattr(clock, "now") else clock
         self._parser = xf.FrameParser(api_mode)
         self._txq: queue.Queue = queue.Queue(maxsize=int(tx_queue))
-        self._rx: list = []
+        self._rx: collections.deque = collections.deque()
+        self._rx_limit = int(rx_queue)
         self._rx_lock = threading.Lock()
         self._pending: dict[int, list] = {}  # frame id -> [command, Event, ATResponse | None]
         self._pending_lock = threading.Lock()
@@ -216,7 +227,7 @@ class XBeeRadio(Radio):
             raise DeviceInitError(f"{url.text}: option protocol={protocol!r} must be zigbee or 802.15.4")
         return cls(port, baud=url.option("baud", 115200, int), api_mode=_MODES[mode_text], protocol=protocol,
                    open_timeout=url.option("open_timeout", 2.0, float), tx_queue=url.option("tx_queue", 64, int),
-                   clock=context.get("clock"))
+                   rx_queue=url.option("rx_queue", DEFAULT_RX_QUEUE, int), clock=context.get("clock"))
 
     # ------------------------------------------------------------------ Radio port
     @property
@@ -245,11 +256,17 @@ class XBeeRadio(Radio):
             fd = xf.tx16_request(fid, payload, dest16=xf.BROADCAST16)
         self._enqueue(xf.build_frame(fd, self.api_mode), count=True)
 
-    def poll(self) -> list[tuple[bytes, RadioMeta]]:
-        """Every payload received since the last poll, oldest first; never waits for I/O."""
+    def poll(self, limit: int | None = None) -> list[tuple[bytes, RadioMeta]]:
+        """The payloads received since the last poll, oldest first, at most ``limit`` of them
+        (the rest stay queued); never waits for I/O."""
         self._check_usable()
         with self._rx_lock:
-            out, self._rx = self._rx, []
+            rx = self._rx
+            if limit is None or len(rx) <= limit:
+                out = list(rx)
+                rx.clear()
+            else:
+                out = [rx.popleft() for _ in range(max(0, int(limit)))]
         return out
 
     def info(self) -> dict:
@@ -431,11 +448,16 @@ class XBeeRadio(Radio):
                 source = f"{frame.src16:04X}"
             item = (frame.data, RadioMeta(self._now(), source, frame.rssi))
             with self._rx_lock:
-                if len(self._rx) >= _RX_LIMIT:
-                    del self._rx[0]
+                if len(self._rx) >= self._rx_limit:
+                    self._rx.popleft()
                     c.rx_overflow += 1
+                    overflow = True
+                else:
+                    overflow = False
                 self._rx.append(item)
             c.received += 1
+            if overflow:
+                self._sync_errors()
         elif isinstance(frame, xf.TransmitStatus):
             if frame.status == xf.TX_SUCCESS:
                 c.tx_ok += 1
