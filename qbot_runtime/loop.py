@@ -316,9 +316,10 @@ def _fmt(v: float | None, spec: str) -> str:
 
 def status_line(mode, rate_hz: float, overruns: int, stages: Mapping[str, object] | None = None,
                 neighbours: int | Iterable | None = None, estimate: tuple[float, float] | None = None,
-                cause=None, width: int = 0) -> str:
+                cause=None, width: int = 0, warn: str | None = None) -> str:
     """A one-line live status, e.g.
-    ``RUN  999.8 Hz  ovr 3 | p99 us sens 12 esti 340 trig 5 cont 8 io 20 | nbrs 2 | est (14.92, 15.03)``.
+    ``RUN  999.8 Hz  ovr 3 | p99 us sens 12 esti 340 trig 5 cont 8 io 20 | nbrs 2 | est (14.92, 15.03)``,
+    or with a warning ``RUN  999.8 Hz  ovr 3 | CONFLICT id 2 | p99 us ...``.
 
     Parameters
     ----------
@@ -336,10 +337,15 @@ def status_line(mode, rate_hz: float, overruns: int, stages: Mapping[str, object
         shown after the mode when given (e.g. the failsafe's cause).
     width
         pad the line with spaces to this width so a shorter line overwrites a longer one.
+    warn
+        a warning shown right after the rate (e.g. :meth:`RobotNode.conflict_flags`'s
+        ``CONFLICT id 2``); nothing when None or empty.
     """
     name = getattr(mode, "name", None) or str(mode)
     head = name if cause is None else f"{name}({cause})"
     parts = [f"{head:<5} {_fmt(rate_hz, '7.1f')} Hz  ovr {overruns}"]
+    if warn:
+        parts.append(str(warn))
     if stages:
         cells = []
         for stage, value in stages.items():
