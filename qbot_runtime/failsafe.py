@@ -26,12 +26,24 @@ condition                                               mode    cause
 ``finite`` false, or NaN/inf in a position or an age    STOP    ``non_finite``
 position outside the arena grown by geofence_margin     STOP    ``geofence``
 no valid pose for ``mocap_timeout`` (0.5 s)             STOP    ``mocap_timeout``
+the base's link failed (reopening)                      STOP    ``base_lost``
+base feedback silent for ``base_timeout`` (0.5 s)       STOP    ``base_timeout``
+the trial log cannot be written (``log_error``)         HOLD    ``log_error``
+the mocap driver failed (reopening)                     HOLD    ``mocap_lost``
 pose older than ``mocap_stale`` (0.05 s)                HOLD    ``mocap_stale``
 newest mocap frame has tracking invalid                 HOLD    ``tracking_invalid``
 no valid pose yet since start                           HOLD    ``no_pose``
+the signal sensor failed (reopening)                    HOLD    ``sensor_lost``
 no signal sample for ``signal_timeout`` (1 s)           HOLD    ``signal_timeout``
+the radio failed (reopening)                            HOLD    ``radio_lost``
 none of the above                                       RUN     (none)
 ======================================================  ======  =====================
+
+``log_error`` is a STOP cause with ``log_error: stop`` and no cause at all with
+``log_error: run`` (the robot runs on unlogged; the status line and exit status still say
+so). A lost mocap has no pose, so it reaches ``mocap_timeout`` (STOP) like a silent one.
+Base feedback is judged only once the base has reported once (a base without encoders is
+never "silent").
 
 - HOLD starts at once (the first tick a HOLD condition holds) and returns to RUN (cause
   ``cleared``) on the first tick none holds.
@@ -96,10 +108,16 @@ class Cause(str, enum.Enum):
     NON_FINITE = "non_finite"
     GEOFENCE = "geofence"
     MOCAP_TIMEOUT = "mocap_timeout"
+    BASE_LOST = "base_lost"
+    BASE_TIMEOUT = "base_timeout"
+    LOG_ERROR = "log_error"
+    MOCAP_LOST = "mocap_lost"
     MOCAP_STALE = "mocap_stale"
     TRACKING_INVALID = "tracking_invalid"
     NO_POSE = "no_pose"
+    SENSOR_LOST = "sensor_lost"
     SIGNAL_TIMEOUT = "signal_timeout"
+    RADIO_LOST = "radio_lost"
     CLEARED = "cleared"  #: HOLD -> RUN
     RESTART = "restart"  #: STOP -> RUN by the operator
     START = "start"  #: STOP at start (start_mode: stop)
@@ -108,8 +126,13 @@ class Cause(str, enum.Enum):
         return self.value
 
 
-STOP_CAUSES = frozenset({Cause.NON_FINITE, Cause.GEOFENCE, Cause.MOCAP_TIMEOUT})
-HOLD_CAUSES = frozenset({Cause.MOCAP_STALE, Cause.TRACKING_INVALID, Cause.NO_POSE, Cause.SIGNAL_TIMEOUT})
+STOP_CAUSES = frozenset({Cause.NON_FINITE, Cause.GEOFENCE, Cause.MOCAP_TIMEOUT, Cause.BASE_LOST,
+                         Cause.BASE_TIMEOUT})
+HOLD_CAUSES = frozenset({Cause.MOCAP_LOST, Cause.MOCAP_STALE, Cause.TRACKING_INVALID, Cause.NO_POSE,
+                         Cause.SENSOR_LOST, Cause.SIGNAL_TIMEOUT, Cause.RADIO_LOST})
+#: the device kinds of Observation.lost and the cause each one's loss raises
+LOST_CAUSES = {"mocap": Cause.MOCAP_LOST, "sensor": Cause.SENSOR_LOST, "radio": Cause.RADIO_LOST,
+               "base": Cause.BASE_LOST}
 _RANK = {c: i for i, c in enumerate(Cause)}  # the order of the rule table
 
 
@@ -123,10 +146,26 @@ class FailsafeConfig:
     watchdog_timeout: float = key(0.2, "the control loop silent for this long (s): the watchdog stops the base", (positive, "must be > 0"))
     geofence_margin: float = key(0.5, "STOP when the pose leaves the arena grown by this margin, m", (non_negative, "must be >= 0"))
     start_mode: Literal["run", "stop"] = key("run", "'run', or 'stop': wait for the operator's restart before moving")
+    base_timeout: float = key(0.5, "no feedback from the base for this long (s), once it has reported: STOP", (positive, "must be > 0"))
+    log_error: Literal["hold", "stop", "run"] = key("hold", "when the trial log cannot be written (disk full, I/O error): 'hold', 'stop', or 'run' on unlogged")
+    guard: bool = key(True, "qbot run hands the base's serial port to a guard process that stops the wheels when the run's process freezes or dies")
+    guard_timeout: float = key(0.2, "the guard stops the wheels when no set-point came for this long (s) while they move", (positive, "must be > 0"))
+    reopen_backoff: float = key(0.1, "first wait (s) before reopening a lost device; doubled after each failed try", (positive, "must be > 0"))
+    reopen_max: float = key(5.0, "longest wait (s) between two tries to reopen a lost device", (positive, "must be > 0"))
+    signal_min: float | None = key(None, "readings below this are invalid samples, not filter inputs; null: derived from the field over the arena")
+    signal_max: float | None = key(None, "readings above this are invalid samples, not filter inputs; null: derived from the field over the arena")
 
     def validate(self):
         if not self.mocap_stale < self.mocap_timeout:
             return "mocap_stale", "must be less than failsafe.mocap_timeout"
+        if not self.reopen_backoff <= self.reopen_max:
+            return "reopen_backoff", "must be at most failsafe.reopen_max"
+        for name in ("signal_min", "signal_max"):
+            v = getattr(self, name)
+            if v is not None and not math.isfinite(v):
+                return name, "must be a finite number or null"
+        if self.signal_min is not None and self.signal_max is not None and not self.signal_min < self.signal_max:
+            return "signal_min", "must be less than failsafe.signal_max"
         return None
 
 
@@ -152,6 +191,13 @@ class Observation:
         every number of the command and the state is finite (see :func:`all_finite`).
     restart_requested
         the operator asked to leave STOP on this tick.
+    base_feedback_age
+        seconds since the base last reported its wheels; None if it never has.
+    lost
+        the device kinds (``"mocap"``, ``"sensor"``, ``"radio"``, ``"base"``) that failed and
+        are being reopened.
+    log_ok
+        False once the trial log could not be written.
     """
 
     t: float
@@ -162,6 +208,9 @@ class Observation:
     arena: tuple[float, float, float, float] | None = None
     finite: bool = True
     restart_requested: bool = False
+    base_feedback_age: float | None = None
+    lost: frozenset = frozenset()
+    log_ok: bool = True
 
 
 @dataclass(frozen=True)
@@ -262,6 +311,7 @@ class Failsafe:
         self._t_first: float | None = None
         self._pose_seen = False
         self._mocap_bad_since: float | None = None
+        self._stop_causes = STOP_CAUSES | ({Cause.LOG_ERROR} if self.cfg.log_error == "stop" else set())
 
     @property
     def mode(self) -> Mode:
@@ -319,12 +369,19 @@ class Failsafe:
         if not signal_age < cfg.signal_timeout:
             causes.append(Cause.SIGNAL_TIMEOUT)
 
+        for kind in obs.lost:
+            causes.append(LOST_CAUSES[kind])
+        if obs.base_feedback_age is not None and not obs.base_feedback_age < cfg.base_timeout:
+            causes.append(Cause.BASE_TIMEOUT)  # NaN counts as silent
+        if not obs.log_ok and cfg.log_error != "run":
+            causes.append(Cause.LOG_ERROR)
+
         return tuple(sorted(set(causes), key=_RANK.__getitem__))
 
     def step(self, obs: Observation) -> Decision:
         """Advance the machine by one tick; see the module docstring for the rules."""
         active = self.active_causes(obs)
-        stop = [c for c in active if c in STOP_CAUSES]
+        stop = [c for c in active if c in self._stop_causes]
         old = self._mode
         new, why = old, None
         if old is Mode.STOP:

@@ -19,6 +19,8 @@ BACKENDS: dict[str, str] = {
     "sim.set_default_threads": "sim_backend.batch_world:set_default_threads",
     # every emulated device of a team: Emulation(scenario_path, out_dir, ...)
     "sim.emulation": "sim_backend.emulate:Emulation",
+    # a motor base behind its guard process: GuardedBase.from_url(url, robot_model, clock, timeout=...)
+    "base.guard": "drivers.base_guard:GuardedBase",
 }
 
 

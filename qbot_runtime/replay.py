@@ -71,7 +71,7 @@ def replay(path) -> ReplayResult:
         if channel == "/tick":
             inp = tick_input(msg)
             out = core.step(inp)
-            dec, command = sup.decide(inp, out, bool(msg.get("restart", False)))
+            dec, command = sup.decide(inp, out, bool(msg.get("restart", False)), msg.get("devices"))
             pending = (msg["k"], {"mode": dec.mode.name, "command": None if command is None else list(command),
                                   "fire": out.broadcast is not None, "u": list(out.u)})
             res.ticks += 1

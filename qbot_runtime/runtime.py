@@ -1,10 +1,17 @@
 """``qbot run``: one robot's process, from the devices in its robot file to the motors.
 
 Opening, in this order and before anything moves: the robot file and the scenario are
-validated; every device URL is parsed and its driver found; the signing key is read; then
-the radio, the mocap, the signal sensor and last the motor base are opened (a failure closes
-what was opened and names the device). Then a :class:`~qbot_runtime.loop.FixedRateLoop`
-runs at 1 / ``sim.dt`` (1 kHz by default) with absolute deadlines; each tick:
+validated; every device URL is parsed, its driver found and its options checked; the
+signing key is read; the trial log is created and its first records are written and
+fsynced (a log target that cannot be written fails here, before any device); then the
+radio, the mocap, the signal sensor and last the motor base are opened (a failure closes
+what was opened and names the device). With ``failsafe.guard`` (the default) the base's
+serial port is owned by a guard process (:mod:`drivers.base_guard`) that stops the wheels
+when this process freezes or dies. Every device is wrapped in
+:class:`~qbot_runtime.reopen.Reopening`: a device that fails is reopened with back-off
+while the failsafe holds (sensor, radio) or stops (base). Then a
+:class:`~qbot_runtime.loop.FixedRateLoop` runs at 1 / ``sim.dt`` (1 kHz by default) with
+absolute deadlines; each tick:
 
     sensing     poll mocap, wheels, sensor, radio (decode and verify packets)
     estimation  state estimate, particle filter, fusion (15)
@@ -13,10 +20,14 @@ runs at 1 / ``sim.dt`` (1 kHz by default) with absolute deadlines; each tick:
     failsafe    :class:`Supervisor`: RUN / HOLD (u = 0) / STOP (base stopped)
     io          command the base, broadcast if the trigger fired (RUN only), log
 
-An independent :class:`~qbot_runtime.failsafe.Watchdog` stops the base if the loop stalls.
-SIGINT and SIGTERM end the loop; closing stops the base, writes the summary, flushes and
-closes the log and closes the devices (base first). SIGUSR1 asks the failsafe to leave STOP
-(an operator restart; refused while a cause remains).
+An independent :class:`~qbot_runtime.failsafe.Watchdog` thread stops the base if the loop
+stalls (the guard process covers a frozen or killed process). Signal readings outside the
+plausible range (``failsafe.signal_min`` / ``signal_max``) are invalid samples, dropped and
+counted before the filter sees them. A trial log that cannot be written is a failsafe cause
+(``failsafe.log_error``). SIGINT and SIGTERM end the loop (and interrupt the opening of the
+devices); closing stops the base, writes the summary, flushes and closes the log and closes
+the devices (base first). SIGUSR1 asks the failsafe to leave STOP (an operator restart;
+refused while a cause remains).
 
 :class:`Supervisor` is the part between the step and the motors, a pure function of the
 tick's inputs and outputs; ``qbot replay`` runs the same class on a log's inputs.
@@ -24,6 +35,7 @@ tick's inputs and outputs; ``qbot replay`` runs the same class on a log's inputs
 
 from __future__ import annotations
 
+import collections
 import math
 import signal
 import sys
@@ -36,14 +48,17 @@ import numpy as np
 from .clocks import MonotonicClock
 from .device_url import driver_class, open_device, parse_url
 from .errors import ConfigError, QbotError
-from .failsafe import Failsafe, Mode, Observation, Watchdog, command_for
+from .failsafe import LOST_CAUSES, Failsafe, Mode, Observation, Watchdog, command_for
 from .loop import FixedRateLoop, StageTimer, pin_cpus, status_line, try_realtime
 from .mavlink_codec import MavlinkCodec, load_key
 from .pf_kernels import warm_up
 from .node import RobotNode
+from .registry import resolve
+from .reopen import wrap
 from .robot import RobotCore, TickInput, TickOutput
 from .robot_config import RobotConfig
 from .runtime_log import RobotLogger, metadata
+from .signal_model import SignalModel
 
 KINDS = ("radio", "mocap", "sensor", "base")
 
@@ -60,8 +75,12 @@ class Supervisor:
         self.last_valid = True
         self.last_reading_t: float | None = None
 
-    def decide(self, inp: TickInput, out: TickOutput, restart: bool = False):
-        """Returns (decision, command): command None means stop the base."""
+    def decide(self, inp: TickInput, out: TickOutput, restart: bool = False, devices: dict | None = None):
+        """Returns (decision, command): command None means stop the base.
+
+        ``devices`` is what the runtime knows of its devices beyond the tick's inputs:
+        ``{"lost": [kinds], "base_age": s or None, "log_ok": bool}`` (None: all well).
+        """
         t = inp.t
         if inp.pose is not None:
             self.last_valid = inp.pose.valid
@@ -71,10 +90,15 @@ class Supervisor:
         pose_age = est.age(t) if math.isfinite(est.pose_t) else None
         signal_age = None if self.last_reading_t is None else t - self.last_reading_t
         values = (*out.tau, *out.u) + ((*out.hand, *out.hand_velocity) if out.has_state else ())
+        if inp.pose is not None:  # a NaN pose is a broken mocap, not merely a stale one
+            values += (inp.pose.x, inp.pose.y, inp.pose.yaw)
         finite = not out.non_finite and all(math.isfinite(v) for v in values)
+        dev = devices or {}
         obs = Observation(t, pose_age, signal_age, pose_valid=self.last_valid,
                           position=out.hand if out.has_state else None, arena=self.arena,
-                          finite=finite, restart_requested=restart)
+                          finite=finite, restart_requested=restart,
+                          base_feedback_age=dev.get("base_age"), lost=frozenset(dev.get("lost", ())),
+                          log_ok=dev.get("log_ok", True))
         dec = self.failsafe.step(obs)
         if dec.mode is Mode.RUN and out.has_state:
             tau = out.tau
@@ -83,6 +107,54 @@ class Supervisor:
         else:
             tau = None
         return dec, command_for(dec.mode, tau, self.core.model.wheel_torque_max)
+
+
+def signal_range(sc) -> tuple[float, float]:
+    """The plausible signal readings: ``failsafe.signal_min`` / ``signal_max``, or derived.
+
+    Derived bounds: the field's noise-free value (10)/(33) at the closest distance the
+    model allows and at twice the arena's diagonal, widened by ``10 sqrt(R) + 10`` on
+    each side (R the field's noise variance), so every honest reading of the scenario's
+    field lies well inside and a value like 1e300 or a stuck ADC rail does not.
+    """
+    fs = sc.failsafe
+    model = SignalModel.from_config(sc.field)
+    a = sc.arena
+    far = 2.0 * math.hypot(a.x_max - a.x_min, a.y_max - a.y_min)
+    near = sc.field.min_distance
+    values = [float(model.mean_from_d2(d * d)) for d in (near, far)]
+    margin = 10.0 * math.sqrt(max(sc.field.noise_variance, 0.0)) + 10.0
+    lo = min(values) - margin if fs.signal_min is None else fs.signal_min
+    hi = max(values) + margin if fs.signal_max is None else fs.signal_max
+    return lo, hi
+
+
+def check_device_urls(rc: RobotConfig) -> dict[str, str]:
+    """Every device URL parsed, its driver found and its options checked, before any opens.
+
+    A driver class may define ``url_options(url)`` or ``check_url(url)`` (a classmethod that
+    raises DeviceInitError for a bad option); both are called here. Returns kind -> URL.
+    """
+    urls = {kind: getattr(rc.devices, kind) for kind in KINDS}
+    for kind, url in urls.items():
+        parsed = parse_url(url)
+        cls = driver_class(kind, parsed.scheme)
+        for hook in ("check_url", "url_options"):
+            fn = getattr(cls, hook, None)
+            if callable(fn):
+                try:
+                    fn(parsed)
+                except NotImplementedError:
+                    pass
+    return urls
+
+
+def open_base(url: str, sc, clock):
+    """The motor base of ``url``: behind the guard process with ``failsafe.guard``."""
+    if sc.failsafe.guard:
+        return resolve("base.guard").from_url(parse_url(url), robot_model=sc.robot_model, clock=clock,
+                                              timeout=sc.failsafe.guard_timeout)
+    return open_device("base", url, robot_model=sc.robot_model, clock=clock)
 
 
 class RobotRuntime:
@@ -100,37 +172,86 @@ class RobotRuntime:
         self.out = out
         self.devices: dict = {}
         self.log = None
+        self.logger = None
         self.restart = threading.Event()
         self.stop_event = threading.Event()
         self.k = 0
         self.stats = None
         self.crashed: BaseException | None = None
+        self.mode = Mode.RUN
+        self.cause = None
+        self.events: list[dict] = []  #: device losses and reopenings, guard stops (the summary's record)
+        self._pending_events: collections.deque = collections.deque()
+        self.invalid_readings = 0
+        self.signal_bounds = signal_range(self.sc)
+        self.log_error: str | None = None
+        self.log_error_t: float | None = None
+        self._created_log = False
+        self._guard_stops_seen = 0
 
     # -- opening -------------------------------------------------------------------------
     def open(self) -> "RobotRuntime":
         rc, sc = self.rc, self.sc
-        urls = {kind: getattr(rc.devices, kind) for kind in KINDS}
-        for kind, url in urls.items():  # every URL and driver before any device opens
-            driver_class(kind, parse_url(url).scheme)
+        urls = check_device_urls(rc)
         sec = rc.file.security
         key = load_key(rc.resolve(sec.key_file)) if sec.key_file else None
         if key is None and not sec.allow_unsigned:
             raise ConfigError("no security.key_file and allow_unsigned is false", source=str(rc.path), key="security")
-        context = {"radio": {}, "mocap": {"clock": self.clock}, "sensor": {"clock": self.clock},
-                   "base": {"robot_model": sc.robot_model, "clock": self.clock}}
+        self.seed_seq = np.random.SeedSequence(self.seed)
+        fs = sc.failsafe
         try:
+            self._open_log()
             for kind in KINDS:
-                self.devices[kind] = open_device(kind, urls[kind], **context[kind])
+                opener = self._opener(kind, urls[kind])
+                self.devices[kind] = wrap(kind, opener(), opener, backoff=fs.reopen_backoff,
+                                          backoff_max=fs.reopen_max, on_event=self._device_event)
             self._build(key)
         except BaseException:
             self.close_devices()
+            self._discard_log()
             raise
         return self
+
+    def _opener(self, kind: str, url: str):
+        sc, clock = self.sc, self.clock
+        if kind == "base":
+            return lambda: open_base(url, sc, clock)
+        context = {"radio": {}, "mocap": {"clock": clock}, "sensor": {"clock": clock}}[kind]
+        return lambda: open_device(kind, url, **context)
+
+    def _open_log(self) -> None:
+        """Create the trial log and write its first records now (ConfigError if it cannot)."""
+        if self.log_path is None:
+            return
+        from .trial_log import TrialLog
+
+        path = self.log_path
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise ConfigError(f"cannot create the log folder: {exc.strerror or exc}", source=str(path.parent)) from None
+        existed = path.exists()
+        self.log = TrialLog(path, metadata=metadata(self.sc, self.id, self.seed_seq, self.rc.path.read_text()))
+        self._created_log = not existed
+
+    def _discard_log(self) -> None:
+        """Opening failed: close the log; remove it if this run created it (it holds no trial)."""
+        log, self.log = self.log, None
+        if log is None:
+            return
+        try:
+            log.close()
+        except QbotError:
+            pass
+        if self._created_log and log.path.is_file():
+            try:
+                log.path.unlink()
+            except OSError:
+                pass
 
     def _build(self, key) -> None:
         rc, sc, sec = self.rc, self.sc, self.rc.file.security
         self.codec = MavlinkCodec(self.id, key=key, link_id=sec.link_id, allow_unsigned=sec.allow_unsigned)
-        self.seed_seq = np.random.SeedSequence(self.seed)
         self.core = RobotCore(sc, self.id, np.random.default_rng(self.seed_seq))
         self.timer = StageTimer(("sensing", "estimation", "trigger", "control", "io"))
         self.core.timer = self.timer
@@ -139,11 +260,7 @@ class RobotRuntime:
         self.supervisor = Supervisor(self.core)
         self.watchdog = Watchdog(sc.failsafe.watchdog_timeout, on_stall=self._stall, clock=self.clock)
         warm_up()  # compile the particle-filter kernels now, not in the first tick
-        if self.log_path is not None:
-            from .trial_log import TrialLog
-
-            self.log_path.parent.mkdir(parents=True, exist_ok=True)
-            self.log = TrialLog(self.log_path, metadata=metadata(sc, self.id, self.seed_seq, rc.path.read_text()))
+        if self.log is not None:
             self.logger = RobotLogger(self.log, self.core)
 
     def _stall(self) -> None:
@@ -156,31 +273,97 @@ class RobotRuntime:
                 self.log.write("/watchdog", now, {"t": now, "event": "control loop stalled: base stopped",
                                                   "stalls": self.watchdog.stalls})
 
+    def _device_event(self, kind: str, event: str, detail: str) -> None:
+        """From a device's reopening thread or the loop: handed to the loop's next tick."""
+        self._pending_events.append({"t": self.clock.now(), "device": kind, "event": event, "detail": detail})
+
     # -- the loop ------------------------------------------------------------------------
+    def _device_state(self, t: float) -> dict:
+        """What the failsafe needs to know about the devices on this tick."""
+        d = self.devices
+        lost = [k for k in KINDS if d[k].lost]
+        base_age = d["base"].feedback_age(t)
+        log = self.log
+        if log is not None and self.log_error is None and log.error is not None:
+            self.log_error, self.log_error_t = str(log.error), t
+            self._warn(f"the trial log cannot be written ({self.log_error}): failsafe.log_error = "
+                       f"{self.sc.failsafe.log_error}")
+        return {"lost": lost, "base_age": base_age, "log_ok": self.log_error is None}
+
+    def _drain_events(self) -> None:
+        base = self.devices["base"]
+        stops = getattr(base, "link_stops", None)
+        if stops is not None and len(stops) > self._guard_stops_seen:
+            for reason in list(stops)[self._guard_stops_seen:]:
+                self._device_event("base", "guard_stop", reason)
+            self._guard_stops_seen = len(stops)
+        while self._pending_events:
+            ev = self._pending_events.popleft()
+            if len(self.events) < 1000:
+                self.events.append(ev)
+            if self.log is not None:
+                if ev["event"] == "guard_stop":
+                    self.log.write("/watchdog", ev["t"], ev)
+                else:  # lost (with the failsafe cause it raises), reopened, retry_failed
+                    cause = LOST_CAUSES[ev["device"]] if ev["event"] == "lost" else None
+                    self.log.write("/failsafe", ev["t"], dict(ev, cause=None if cause is None else str(cause)))
+            if ev["event"] in ("lost", "reopened"):
+                self._warn(f"{ev['device']} {ev['event']}: {ev['detail']}")
+
+    def _plausible(self, inp: TickInput) -> None:
+        r = inp.reading
+        if r is None:
+            return
+        lo, hi = self.signal_bounds
+        if not (math.isfinite(r.value) and lo <= r.value <= hi):
+            self.invalid_readings += 1
+            if self.log is not None and (self.invalid_readings == 1 or self.invalid_readings % 1000 == 0):
+                self.log.write("/failsafe", inp.t, {"t": inp.t, "event": "invalid_reading", "device": "sensor",
+                                                    "value": r.value if math.isfinite(r.value) else str(r.value),
+                                                    "range": [lo, hi], "count": self.invalid_readings})
+            inp.reading = None
+
     def tick(self, k: int, t: float):
         timer = self.timer
         timer.begin()
         # the time of sensing on the clock the drivers stamp their samples with (the loop's
         # scheduled t can be behind it when a tick is late, which would make poses look fresh)
         t = self.clock.now()
+        self._drain_events()
         inp = self.node.sense(t)
+        self._plausible(inp)
         inp.may_broadcast = self.mode is Mode.RUN
         timer.mark("sensing")
         out = self.core.step(inp)
         restart = self.restart.is_set()
         if restart:
             self.restart.clear()
-        dec, command = self.supervisor.decide(inp, out, restart)
-        tx = self.node.act(out, command, hold=dec.mode is Mode.HOLD)  # the step fired only if the last mode was RUN
-        if self.log is not None:
-            self.logger.tick(k, inp, out, dec, command, restart, self.node.last_rx, tx)
+        devices = self._device_state(t)
+        dec, command = self.supervisor.decide(inp, out, restart, devices)
+        # the step fired only if the last mode was RUN; a lost radio takes no packet
+        tx = self.node.act(out, command, hold=dec.mode is Mode.HOLD)
+        if self.logger is not None:
+            self.logger.tick(k, inp, out, dec, command, restart, self.node.last_rx, tx, devices)
         timer.mark("io")
         self.watchdog.kick()
         self.k = k
-        self.mode = dec.mode
+        self.mode, self.cause = dec.mode, dec.cause
         if k % 500 == 0 and (self.status or (self.log is not None and k % 1000 == 0)):
             self._report(t, out)
         return None
+
+    def _warn(self, text: str) -> None:
+        if self.status:
+            print("\r\033[K", end="", file=self.out)
+        print(f"qbot run: {text}", file=self.out, flush=True)
+
+    def _flags(self) -> str | None:
+        flags = [f"{k} lost" for k in KINDS if self.devices[k].lost]
+        if self.log_error is not None:
+            flags.append("LOG FAILED")
+        if self.invalid_readings:
+            flags.append(f"invalid readings {self.invalid_readings}")
+        return ", ".join(flags) or None
 
     def _report(self, t, out) -> None:
         loop = self.loop
@@ -191,7 +374,10 @@ class RobotRuntime:
                                           "overruns": st.overruns, "skipped": st.skipped})
         if self.status:
             line = status_line(self.mode.name, st.achieved_rate, st.overruns, snap, out.neighbours,
-                               out.fused if out.has_state else None)
+                               out.fused if out.has_state else None, cause=self.cause)
+            flags = self._flags()
+            if flags:
+                line += f" | {flags}"
             print("\r" + line, end="", file=self.out, flush=True)
 
     def run(self, duration: float | None = None, realtime: bool = False, cpus=None) -> None:
@@ -232,16 +418,35 @@ class RobotRuntime:
             self.close_devices()
 
     def _close_log(self) -> None:
-        if self.log is not None:
-            st = self.stats
-            counters = {"bad_packets": self.node.bad_packets, "codec": self.codec.counters.as_dict(),
-                        "loop": None if st is None else {"ticks": st.ticks, "overruns": st.overruns,
-                                                         "skipped": st.skipped, "achieved_rate": st.achieved_rate},
-                        "failsafe_transitions": self.supervisor.failsafe.transition_count,
-                        "pf_resamples": self.core.pf.resamples}
-            self.summary = self.logger.summary(self.clock.now(), self.sc.source, counters)
-            log, self.log = self.log, None
+        if self.log is None:
+            return
+        if self.logger is None:  # opened, but the run never built its core
+            self._discard_log()
+            return
+        self._drain_events()
+        st = self.stats
+        counters = {"bad_packets": self.node.bad_packets, "codec": self.codec.counters.as_dict(),
+                    "loop": None if st is None else {"ticks": st.ticks, "overruns": st.overruns,
+                                                     "skipped": st.skipped, "achieved_rate": st.achieved_rate},
+                    "failsafe_transitions": self.supervisor.failsafe.transition_count,
+                    "pf_resamples": self.core.pf.resamples}
+        counters.update(self.fault_summary())
+        self.summary = self.logger.summary(self.clock.now(), self.sc.source, counters)
+        log, self.log = self.log, None
+        try:
             log.close()
+        except QbotError as exc:
+            self.log_error = self.log_error or str(exc)
+
+    def fault_summary(self) -> dict:
+        """What went wrong during the run, for the summary and the exit status."""
+        fs = self.supervisor.failsafe if hasattr(self, "supervisor") else None
+        return {"final_mode": self.mode.name, "final_cause": None if self.cause is None else str(self.cause),
+                "transitions": [] if fs is None else [
+                    {"t": tr.t, "from": tr.from_mode.name, "to": tr.to_mode.name, "cause": str(tr.cause)}
+                    for tr in fs.transitions[-50:]],
+                "device_events": self.events[-50:], "invalid_readings": self.invalid_readings,
+                "log_error": self.log_error, "log_error_t": self.log_error_t}
 
     def close_devices(self) -> None:
         for kind in ("base", "sensor", "mocap", "radio"):
@@ -259,8 +464,16 @@ class RobotRuntime:
         self.close()
 
 
+def _interrupt(*_):
+    raise KeyboardInterrupt
+
+
 def run_robot(rc: RobotConfig, *, log_path=None, duration=None, realtime=False, cpus=None, status=True) -> dict:
-    """The body of ``qbot run``: signals, open, loop, close. Returns the summary."""
+    """The body of ``qbot run``: signals, open, loop, close. Returns the summary.
+
+    While the devices open, SIGINT and SIGTERM interrupt the opening (KeyboardInterrupt:
+    what was opened is closed); during the loop they end it cleanly.
+    """
     rt = RobotRuntime(rc, log_path=log_path, status=status)
     previous = {}
 
@@ -268,10 +481,12 @@ def run_robot(rc: RobotConfig, *, log_path=None, duration=None, realtime=False, 
         rt.stop_event.set()
 
     for sig in (signal.SIGINT, signal.SIGTERM):
-        previous[sig] = signal.signal(sig, stop)
+        previous[sig] = signal.signal(sig, _interrupt)
     previous[signal.SIGUSR1] = signal.signal(signal.SIGUSR1, lambda *_: rt.restart.set())
     try:
         rt.open()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, stop)
         try:
             rt.run(duration=duration, realtime=realtime, cpus=cpus)
         finally:
@@ -282,4 +497,5 @@ def run_robot(rc: RobotConfig, *, log_path=None, duration=None, realtime=False, 
     st = rt.stats
     return {"robot": rt.id, "ticks": st.ticks if st else 0, "achieved_rate": st.achieved_rate if st else 0.0,
             "overruns": st.overruns if st else 0, "summary": getattr(rt, "summary", None),
-            "log": str(log_path) if log_path else None, "when": time.strftime("%Y-%m-%d %H:%M:%S")}
+            "log": str(log_path) if log_path else None, "when": time.strftime("%Y-%m-%d %H:%M:%S"),
+            "faults": rt.fault_summary()}

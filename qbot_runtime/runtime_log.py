@@ -9,14 +9,17 @@ channels:
 channel             rate          fields
 ==================  ============  ==========================================================
 ``/tick``           every tick    k, t, pose [t, x, y, yaw, valid], wheels [t, l, r], reading
-                                  [t, value], rx (decoded packets), restart: the inputs of the
-                                  step, exactly, so ``qbot replay`` can feed them again
+                                  [t, value], rx (decoded packets), restart, devices (lost, base
+                                  feedback age, log ok): the inputs of the step and of the
+                                  failsafe, exactly, so ``qbot replay`` can feed them again
 ``/control``        every tick    t, mode, command [tau_l, tau_r] or null (base stopped), u,
                                   g, fire: what went to the motors and the trigger's decision
 ``/radio/tx``       per packet    t, raw (hex), decoded
 ``/radio/rx``       per packet    t, raw (hex), decoded
-``/failsafe``       transitions   t, from, to, cause
-``/watchdog``       stalls        t, event, stalls (the watchdog thread stopped the base)
+``/failsafe``       transitions   t, from, to, cause; and device events: t, device, event
+                                  (lost, reopened, retry_failed, invalid_reading), detail, cause
+``/watchdog``       stalls        t, event, stalls (the watchdog thread stopped the base); guard
+                                  stops: t, device, event "guard_stop", detail
 ``/state``          decimated     t, pose [x, y, theta], nu, omega, hand, hand_velocity
 ``/signal``         per reading   t, value
 ``/estimate``       decimated     t, p_s, fused, spread, leader, neighbours, events, samples
@@ -53,14 +56,19 @@ def msg_from_fields(f) -> StateMessage:
                         (float(f[6]), float(f[7])), int(f[8]), int(f[9]))
 
 
-def tick_record(k: int, inp: TickInput, restart: bool = False) -> dict:
+def tick_record(k: int, inp: TickInput, restart: bool = False, devices: dict | None = None) -> dict:
+    """The /tick record; ``devices`` is the Supervisor's device state (lost devices, base
+    feedback age, log ok), kept so a replay judges the same failsafe inputs."""
     p, w, r = inp.pose, inp.wheels, inp.reading
-    return {"k": k, "t": inp.t,
-            "pose": None if p is None else [p.t, p.x, p.y, p.yaw, p.valid],
-            "wheels": None if w is None else [w.t, w.left, w.right],
-            "reading": None if r is None else [r.t, r.value],
-            "rx": [msg_fields(m) for m in inp.messages], "restart": restart,
-            "may_broadcast": inp.may_broadcast}
+    rec = {"k": k, "t": inp.t,
+           "pose": None if p is None else [p.t, p.x, p.y, p.yaw, p.valid],
+           "wheels": None if w is None else [w.t, w.left, w.right],
+           "reading": None if r is None else [r.t, r.value],
+           "rx": [msg_fields(m) for m in inp.messages], "restart": restart,
+           "may_broadcast": inp.may_broadcast}
+    if devices is not None:
+        rec["devices"] = devices
+    return rec
 
 
 def tick_input(rec: dict) -> TickInput:
@@ -115,7 +123,7 @@ class RobotLogger:
         self.last_fused: list | None = None  #: p'_s of the last tick with a state, for /summary
 
     def tick(self, k: int, inp: TickInput, out: TickOutput, decision, command, restart: bool = False,
-             rx=(), tx: bytes | None = None) -> None:
+             rx=(), tx: bytes | None = None, devices: dict | None = None) -> None:
         """Every channel of one tick; ``decision`` is the Supervisor's (mode, transition)."""
         log, t = self.log, inp.t
         mode = decision.mode.name
@@ -123,7 +131,7 @@ class RobotLogger:
             self.transition(decision.transition)
         if out.has_state:
             self.last_fused = list(out.fused)
-        log.write("/tick", t, tick_record(k, inp, restart))
+        log.write("/tick", t, tick_record(k, inp, restart, devices))
         log.write("/control", t, {"k": k, "t": t, "mode": mode, "command": None if command is None else list(command),
                                   "u": list(out.u), "g": out.g, "fire": out.broadcast is not None})
         for raw, msg in rx:

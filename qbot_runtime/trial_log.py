@@ -423,6 +423,11 @@ class TrialLog:
                                 file_bytes=self._file_bytes, flushes=self._flushes)
 
     @property
+    def error(self) -> BaseException | None:
+        """The write error that stopped the log (disk full, I/O error), or None; cheap to poll."""
+        return self._error
+
+    @property
     def closed(self) -> bool:
         return self._closed
 

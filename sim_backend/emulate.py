@@ -9,13 +9,17 @@ For a scenario with n robots this starts
 - one NatNet server on loopback streaming every robot's rigid body (``qbot1``, ``qbot2``...)
   at the scenario's mocap rate (120 Hz unless it says otherwise),
 - one base emulator per robot on a pty (Kobuki by default, or Create), driving the body's
-  wheels,
+  wheels (``wheel_delay`` and ``wheel_accel`` model the base's motor controller),
 - one signal module per robot on a pty, printing the field's readings at the robot's hand,
 
 then writes, into the output folder, a copy of the scenario, a fresh 32-byte signing key
 (``team.key``, from the operating system's random source: a key is a secret, not a
 simulation draw) and one robot file per robot (``robot<ID>.yaml``) whose device URLs point
 at those emulators. :meth:`Emulation.start` returns once every emulator runs.
+
+Faults for tests and rehearsals: :attr:`Emulation.mocap_faults` (a robot's rigid body
+missing, untracked, NaN or offset), a base emulator's ``muted`` flag (Kobuki: no feedback;
+Create: ``paused``), :meth:`~sim_backend.realtime.RealtimeWorld.teleport`.
 """
 
 from __future__ import annotations
@@ -45,7 +49,8 @@ class Emulation:
     def __init__(self, scenario_path: str | Path, out_dir: str | Path, *, seed: int = 0,
                  base: str = "kobuki", natnet_version: tuple[int, int] = (4, 1),
                  mocap_rate: float | None = None, sensor_rate: float = 100.0,
-                 physics_rate: float = 500.0, overrides: list[str] | tuple[str, ...] = ()):
+                 physics_rate: float = 500.0, overrides: list[str] | tuple[str, ...] = (),
+                 wheel_delay: float = 0.0, wheel_accel: float | None = None):
         if base not in BASES:
             raise ValueError(f"base must be one of {BASES}, got {base!r}")
         self.scenario_path = Path(scenario_path)
@@ -58,7 +63,11 @@ class Emulation:
         self.mocap_rate = mocap_rate or min(self.sc.mocap.rate, 120.0)
         self.sensor_rate = sensor_rate
         self._seqs = np.random.SeedSequence(seed).spawn(2)  # the air's stream, the world's streams
-        self.world = RealtimeWorld(self.sc, self._seqs[1], physics_rate)
+        self.world = RealtimeWorld(self.sc, self._seqs[1], physics_rate, wheel_accel=wheel_accel,
+                                   wheel_delay=wheel_delay)
+        #: fault injection per robot id: "silent" (no rigid body in the frames), "invalid"
+        #: (tracking-valid flag off), "nan" (a NaN pose), or (dx, dy) added to the pose
+        self.mocap_faults: dict[int, object] = {}
         self.devices: list = []
         self.robot_files: dict[int, Path] = {}
         self.xbees: dict[int, XBeeModuleEmulator] = {}
@@ -105,7 +114,16 @@ class Emulation:
         out = []
         for r in self.sc.robots:
             x, y, yaw = self.world.pose(r.id)
-            out.append((r.id, f"qbot{r.id}", x, y, yaw, True))
+            fault, valid = self.mocap_faults.get(r.id), True
+            if fault == "silent":
+                continue
+            if fault == "invalid":
+                valid = False
+            elif fault == "nan":
+                x = float("nan")
+            elif isinstance(fault, tuple):
+                x, y = x + fault[0], y + fault[1]
+            out.append((r.id, f"qbot{r.id}", x, y, yaw, valid))
         return out
 
     def _write_files(self) -> None:

@@ -60,6 +60,7 @@ class KobukiEmulator(PtyEmulator):
         self._enc = [float(encoders[0]), float(encoders[1])]
         self.battery_dv = battery_dv
         self.last_control: tuple[int, int] | None = None  #: (speed, radius) last obeyed
+        self.muted = False  #: fault injection: the feedback stream stops (encoders still count)
         self.controls = 0
         self.packets_sent = 0
         self.bad_checksum = 0
@@ -118,7 +119,7 @@ class KobukiEmulator(PtyEmulator):
         v_l, v_r = self._get()
         self._enc[0] += v_l * dt * TICKS_PER_M
         self._enc[1] += v_r * dt * TICKS_PER_M
-        if not self.baud_matches():
+        if self.muted or not self.baud_matches():
             return
         ts = int((now - self._t0) * 1000.0) & 0xFFFF
         left, right = (int(round(e)) & 0xFFFF for e in self._enc)

@@ -102,6 +102,7 @@ class RealtimeWorld:
         self.bodies: dict[int, QbotBody] = {}
         self._pending: dict[int, deque] = {}
         self._trace: dict[int, deque] = {}
+        self._commands: dict[int, deque] = {}
         for r in scenario.robots:
             body = QbotBody.from_hand(r.position, r.velocity, r.heading, scenario.robot_model)
             body.set_wheel_targets(0.0, 0.0)  # a real base stands still until commanded
@@ -111,6 +112,7 @@ class RealtimeWorld:
             self.bodies[r.id] = body
             self._pending[r.id] = deque()
             self._trace[r.id] = deque(maxlen=max(1, int(trace * physics_rate)))
+            self._commands[r.id] = deque(maxlen=100_000)
         self.model = SignalModel.from_config(scenario.field)
         self.source = np.asarray(scenario.source, float)
         root = seed if isinstance(seed, np.random.SeedSequence) else np.random.SeedSequence(seed)
@@ -141,10 +143,16 @@ class RealtimeWorld:
 
     def set_wheel_speeds(self, robot_id: int, left: float, right: float) -> None:
         with self._lock:
+            self._commands[robot_id].append((time.monotonic(), float(left), float(right)))
             if self.wheel_delay > 0:
                 self._pending[robot_id].append((time.monotonic() + self.wheel_delay, left, right))
             else:
                 self.bodies[robot_id].set_wheel_targets(left, right)
+
+    def commands(self, robot_id: int) -> list[tuple[float, float, float]]:
+        """Every wheel set-point the base emulator obeyed, as (time.monotonic(), left, right)."""
+        with self._lock:
+            return list(self._commands[robot_id])
 
     def trace(self, robot_id: int) -> list[tuple[float, float, float]]:
         """The body's recent poses as (time.monotonic(), x, y), oldest first."""

@@ -1,7 +1,9 @@
 """STOP means zero on the wheels, held; HOLD never follows the encoders (issue: the Kobuki
-STOP crept on at the wheels' own speed).
+STOP crept on at the wheels' own speed); the guard process stops the wheels of a client
+that goes silent or dies.
 
-Each base driver runs against its byte-level emulator over a pty; the emulator's wheels
+Each base driver runs against its byte-level emulator over a pty, in this process or
+behind the guard process; the emulator's wheels
 obey the set-points 50 ms late (:class:`sim_backend.realtime.LaggingWheels`), the way a
 real motor controller lags, and feed the encoders the driver reads back."""
 
@@ -11,8 +13,9 @@ import time
 
 import pytest
 
+from drivers.base_guard import GuardedBase
 from qbot_runtime.config import RobotModelSection
-from qbot_runtime.device_url import open_device
+from qbot_runtime.device_url import open_device, parse_url
 from sim_backend.create_emulator import CreateEmulator
 from sim_backend.kobuki_emulator import KobukiEmulator
 from sim_backend.realtime import LaggingWheels
@@ -25,12 +28,17 @@ BASES = {
 }
 
 
-@pytest.fixture(params=sorted(BASES))
+@pytest.fixture(params=sorted(BASES) + ["kobuki-guarded"])
 def rig(request):
-    emu_cls, url = BASES[request.param]
+    name = request.param.removesuffix("-guarded")
+    emu_cls, url = BASES[name]
     wheels = LaggingWheels(delay=0.05)
     emu = emu_cls(wheels.set, wheels.get).start()
-    base = open_device("base", url.format(port=emu.port), robot_model=MODEL)
+    url = url.format(port=emu.port)
+    if request.param.endswith("-guarded"):  # the serial port owned by the guard process
+        base = GuardedBase.from_url(parse_url(url), MODEL, timeout=0.2)
+    else:
+        base = open_device("base", url, robot_model=MODEL)
     yield base, wheels, emu
     base.close()
     emu.close()
@@ -110,3 +118,75 @@ def test_hold_keeps_the_set_point_off_the_encoders():
             assert max(followed) < 0.8 * min(held)
         finally:
             base.close()
+
+
+def guarded_kobuki(wheels, timeout=0.2):
+    emu = KobukiEmulator(wheels.set, wheels.get).start()
+    base = GuardedBase.from_url(parse_url(f"kobuki://{emu.port}?v_max=0.5"), MODEL, timeout=timeout)
+    return emu, base
+
+
+def test_the_guard_stops_a_silent_client_within_its_timeout_and_resumes():
+    wheels = LaggingWheels(delay=0.0)
+    emu, base = guarded_kobuki(wheels)
+    try:
+        drive_for(base, 1.0)
+        assert min(wheels.commanded()) > 0.3
+        t_silent = time.monotonic()  # the client stops commanding (a frozen loop)
+        samples = watch(wheels, 0.6)
+        zero = [t for t, c, _ in samples if c == (0.0, 0.0)]
+        assert zero and 0.15 < zero[0] - t_silent <= 0.25
+        assert all(c == (0.0, 0.0) for t, c, _ in samples if t >= zero[0])
+        time.sleep(0.3)
+        assert base.link.guard_stops == 1 and "no set-point" in base.link_stops[0]
+        assert base.model.stopped  # the model restarts from rest, not from before the stall
+        drive_for(base, 0.5)
+        assert min(wheels.commanded()) > 0.05  # commands again: driving again
+    finally:
+        base.close()
+        emu.close()
+
+
+def test_the_guard_stops_the_wheels_when_its_client_is_killed(tmp_path):
+    """A client process holding a GuardedBase is SIGKILLed while driving."""
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    wheels = LaggingWheels(delay=0.0)
+    with KobukiEmulator(wheels.set, wheels.get) as emu:
+        code = f"""
+import time
+from drivers.base_guard import GuardedBase
+from qbot_runtime.config import RobotModelSection
+from qbot_runtime.device_url import parse_url
+base = GuardedBase.from_url(parse_url("kobuki://{emu.port}?v_max=0.5"), RobotModelSection(), timeout=5.0)
+print(base.link.proc.pid, flush=True)
+while True:
+    base.command(0.05, 0.05)
+    time.sleep(0.001)
+"""
+        client = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+        guard_pid = int(client.stdout.readline())
+        end = time.monotonic() + 10
+        while min(wheels.commanded()) < 0.3 and time.monotonic() < end:
+            time.sleep(0.01)
+        assert min(wheels.commanded()) > 0.3
+        t_kill = time.monotonic()
+        os.kill(client.pid, signal.SIGKILL)  # the guard's timeout is 5 s: the end-of-file must do it
+        client.wait(5)
+        samples = watch(wheels, 0.5)
+        zero = [t for t, c, _ in samples if c == (0.0, 0.0)]
+        assert zero and zero[0] - t_kill <= 0.1
+        assert all(c == (0.0, 0.0) for t, c, _ in samples if t >= zero[0])
+        end = time.monotonic() + 5
+        while time.monotonic() < end:
+            try:
+                os.kill(guard_pid, 0)
+            except ProcessLookupError:
+                break
+            time.sleep(0.05)
+        else:
+            raise AssertionError("the guard did not exit after its client died")
+        assert emu.last_control == (0, 0)

@@ -6,7 +6,8 @@ Each rig builds the port under test and a handle on the truth behind it:
   emulated modules (ptys);
 - mocap: the sim mocap, the NatNet driver on the loopback NatNet server (3.1 and 4.1);
 - sensor: the sim sensor, the serial-sensor driver on the signal-module emulator (pty);
-- base: the sim base, the Create and Kobuki drivers on their emulators (ptys).
+- base: the sim base, the Create and Kobuki drivers on their emulators (ptys), and the
+  Kobuki behind the guard process.
 
 The same assertions run on every rig: what the runtime relies on from the port.
 """
@@ -357,10 +358,18 @@ class SerialBaseRig:
         from sim_backend.kobuki_emulator import KobukiEmulator
 
         self.wheels = Wheels()
+        guarded = kind.endswith("-guarded")
+        kind = kind.removesuffix("-guarded")
         emu_cls = CreateEmulator if kind == "create" else KobukiEmulator
         self.emu = emu_cls(self.wheels.set, self.wheels.get)
         self.emu.start()
-        self.port = open_device("base", f"{kind}://{self.emu.port}", robot_model=P)
+        if guarded:  # the same port behind the guard process (drivers/base_guard.py)
+            from drivers.base_guard import GuardedBase
+            from qbot_runtime.device_url import parse_url
+
+            self.port = GuardedBase.from_url(parse_url(f"{kind}://{self.emu.port}"), P, timeout=1.0)
+        else:
+            self.port = open_device("base", f"{kind}://{self.emu.port}", robot_model=P)
 
     def advance(self):
         time.sleep(0.002)
@@ -374,7 +383,7 @@ class SerialBaseRig:
         self.emu.close()
 
 
-@pytest.fixture(params=["sim", "create", "kobuki"])
+@pytest.fixture(params=["sim", "create", "kobuki", "kobuki-guarded"])
 def base_rig(request):
     rig = SimBaseRig() if request.param == "sim" else SerialBaseRig(request.param)
     yield rig

@@ -235,9 +235,11 @@ def sil_trial(tmp_path_factory):
     def kill_robot3_later(robots):
         def later():
             deadline = time.monotonic() + 30
-            while not robots[2].log.exists() and time.monotonic() < deadline:
+            # the log is created before the devices open: wait until the loop writes into it
+            while time.monotonic() < deadline and not (robots[2].log.exists()
+                                                       and robots[2].log.stat().st_size > 20000):
                 time.sleep(0.05)
-            time.sleep(4.0)  # robot 3 has been running and logging for 4 s
+            time.sleep(3.0)  # robot 3 has been running and logging for about 3 s
             robots[2].proc.send_signal(signal.SIGKILL)
             killed["at"] = time.monotonic()
         threading.Thread(target=later, daemon=True).start()

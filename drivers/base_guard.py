@@ -1,0 +1,418 @@
+"""The base guard: a small process that owns the motor base's serial port and stops the
+wheels when the control process goes silent, freezes or dies.
+
+Why a process: a watchdog *thread* freezes with its process under ``SIGSTOP`` and dies with
+it under ``SIGKILL``, and neither the iRobot Create OI nor the Kobuki firmware has a
+command timeout of its own (a Drive Direct or a Base Control holds until the next one).
+Robot bases that people deploy put that timeout below the control process (kobuki_node's
+``cmd_vel_timeout``, the Crazyflie's emergency-stop watchdog, ArduPilot's loop-stall
+disarm); here it is this process, started by ``qbot run`` for the run's lifetime.
+
+Who does what::
+
+    qbot run (control process)                      guard process (python -m drivers.base_guard)
+    SpeedBase: torques -> set-points (robot model)  the base driver's SerialWheelLink:
+    GuardLink: set-points  ---- socketpair ---->      protocol, ramp, command rate, STOP latch
+               wheel speeds <---------------------    encoder feedback
+                                                    timer: no set-point for ``timeout`` s
+                                                    while the wheels move -> zero, held
+
+The guard runs the same driver code as an unguarded base (``SpeedBase.open_link``), so the
+protocol, the ramp and the latch of :mod:`drivers.base_model` are the ones under test.
+
+Messages (one per packet of an ``AF_UNIX`` ``SOCK_SEQPACKET`` socketpair, so boundaries
+are kept and either side sees the other's death as end-of-file; first byte the type):
+
+======  ==========  ============================================================
+type    direction   payload
+======  ==========  ============================================================
+``S``   to guard    ``<dd`` wheel linear speed set-points v_l, v_r (m/s)
+``Z``   to guard    stop: zero at once, latched
+``C``   to guard    close: zero, the base's shutdown bytes, release the port, exit
+``R``   to client   JSON: the link opened (its ``info()``)
+``E``   to client   UTF-8: the link could not be opened (the guard exits)
+``F``   to client   ``<ddd`` measured v_l, v_r (m/s) over dt (s)
+``I``   to client   JSON: the link's ``info()``, every 0.25 s
+``T``   to client   ``<d`` the guard stopped the wheels after this many silent seconds
+``L``   to client   UTF-8: the serial link failed (the guard exits)
+======  ==========  ============================================================
+
+Timing: the client sends a set-point at most every 5 ms (and at once when the wheels
+start or stop), so a healthy loop refreshes the guard about 200 times a second; the guard
+waits on the socket with a deadline at the timeout, so it acts within about a millisecond
+of it. On end-of-file (the control process was killed or crashed) the guard commands
+zero at once, keeps sending zero at the base's command rate for ``linger`` s, sends the
+shutdown bytes and exits. The guard runs in its own session (a Ctrl-C meant for ``qbot
+run`` does not reach it), ignores SIGINT and closes the base cleanly on SIGTERM.
+
+What it cannot do: if the guard process itself is killed, the base keeps its last
+command, as without a guard; the control process then sees the guard gone (a
+DeviceIOError on the next command) and the runtime's failsafe handles a lost base.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import select
+import signal
+import socket
+import struct
+import subprocess
+import sys
+import threading
+import time
+
+from qbot_runtime.config import RobotModelSection
+from qbot_runtime.device_url import DeviceURL, driver_class, parse_url
+from qbot_runtime.errors import DeviceInitError, QbotError
+from qbot_runtime.ports import Clock
+
+from .base_model import SpeedBase, WheelLink
+
+_SPEEDS = struct.Struct("<dd")
+_FEEDBACK = struct.Struct("<ddd")
+_SILENCE = struct.Struct("<d")
+_MAX_MSG = 65536
+INFO_PERIOD = 0.25  #: s between two info snapshots the guard sends
+MIN_INTERVAL = 0.005  #: s, the client's shortest interval between two set-points
+
+
+def _json(obj) -> bytes:
+    return json.dumps(obj, default=str).encode()
+
+
+# ---- the control process's side ------------------------------------------------------------
+
+class GuardLink(WheelLink):
+    """A :class:`WheelLink` whose serial port is owned by a guard process.
+
+    Parameters
+    ----------
+    url : str
+        The base's URL (``kobuki:///dev/...``), opened by the guard with its own driver.
+    timeout : float
+        Seconds without a set-point, while the wheels move, after which the guard stops them.
+    open_timeout : float
+        Seconds to wait for the guard to open the base.
+    where : str, optional
+        Name in messages.
+    linger : float
+        Seconds the guard keeps sending zero after the control process is gone.
+    """
+
+    def __init__(self, url: str, timeout: float, open_timeout: float, *, where: str | None = None,
+                 linger: float = 0.5, python: str = sys.executable):
+        if not (math.isfinite(timeout) and timeout > 0):
+            raise DeviceInitError(f"{url}: the guard's timeout {timeout!r} must be > 0")
+        self.url, self.timeout = url, float(timeout)
+        self.where = where or url
+        self._io_error: str | None = None
+        self._info: dict = {}
+        self.sent = 0
+        self.send_failures = 0
+        self.guard_stops = 0
+        self._last_send = -math.inf
+        self._last_speeds = (0.0, 0.0)
+        self._closed = False
+        self._lock = threading.Lock()
+        ours, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+        self._sock = ours
+        cmd = [python, "-m", "drivers.base_guard", "--fd", str(theirs.fileno()), "--timeout", repr(self.timeout),
+               "--linger", repr(float(linger)), url]
+        try:
+            self.proc = subprocess.Popen(cmd, pass_fds=(theirs.fileno(),), stdin=subprocess.DEVNULL,
+                                         start_new_session=True)
+        except OSError as exc:
+            ours.close()
+            raise DeviceInitError(f"{self.where}: cannot start the base guard: {exc}") from None
+        finally:
+            theirs.close()
+        try:
+            self._await_ready(open_timeout)
+        except BaseException:
+            self._kill()
+            raise
+        self._reader = threading.Thread(target=self._read_loop, name=f"{self.where} guard reader", daemon=True)
+        self._reader.start()
+
+    def _await_ready(self, open_timeout: float) -> None:
+        deadline = time.monotonic() + open_timeout
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise DeviceInitError(f"{self.where}: the base guard did not open the base within {open_timeout:g} s")
+            ready, _, _ = select.select([self._sock], [], [], min(left, 0.1))
+            if not ready:
+                if self.proc.poll() is not None:
+                    raise DeviceInitError(f"{self.where}: the base guard exited with status {self.proc.returncode} "
+                                          "before opening the base")
+                continue
+            data = self._sock.recv(_MAX_MSG)
+            if not data:
+                self.proc.wait(timeout=2.0)
+                raise DeviceInitError(f"{self.where}: the base guard exited with status {self.proc.returncode} "
+                                      "before opening the base")
+            kind, body = data[:1], data[1:]
+            if kind == b"R":
+                self._info = json.loads(body)
+                return
+            if kind == b"E":
+                raise DeviceInitError(body.decode("utf-8", "replace"))
+
+    # ---- WheelLink ------------------------------------------------------------------------
+    @property
+    def io_error(self) -> str | None:
+        return self._io_error
+
+    def set_speeds(self, v_l: float, v_r: float) -> None:
+        now = time.monotonic()
+        speeds = (float(v_l), float(v_r))
+        moving, was = speeds != (0.0, 0.0), self._last_speeds != (0.0, 0.0)
+        if now - self._last_send < MIN_INTERVAL and moving == was:
+            return
+        self._last_speeds, self._last_send = speeds, now
+        self._send(b"S" + _SPEEDS.pack(*speeds))
+
+    def stop(self) -> None:
+        self._last_speeds, self._last_send = (0.0, 0.0), time.monotonic()
+        self._send(b"Z", wait=0.05)
+
+    def info(self) -> dict:
+        out = dict(self._info)
+        out.update({"guard_pid": self.proc.pid, "guard_timeout": self.timeout, "guard_stops": self.guard_stops,
+                    "sent_to_guard": self.sent, "send_failures": self.send_failures,
+                    "io_error": self._io_error or out.get("io_error")})
+        return out
+
+    def close(self) -> None:
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+        self._send(b"C", wait=0.2)
+        try:
+            self.proc.wait(timeout=3.0)
+        except subprocess.TimeoutExpired:
+            self._kill()
+        reader = getattr(self, "_reader", None)
+        if reader is not None and reader is not threading.current_thread():
+            reader.join(timeout=1.0)
+        self._sock.close()
+
+    # ---- internals ------------------------------------------------------------------------
+    def _send(self, data: bytes, wait: float = 0.0) -> None:
+        if self._io_error is not None:
+            return
+        try:
+            if wait > 0:
+                ready = select.select([], [self._sock], [], wait)[1]
+                if not ready:
+                    raise BlockingIOError
+            self._sock.send(data, socket.MSG_DONTWAIT)
+            self.sent += 1
+        except BlockingIOError:
+            self.send_failures += 1  # the guard is not reading; its own timer covers this
+        except OSError as exc:
+            self._io_error = self._io_error or f"the base guard is gone ({exc.strerror or exc})"
+
+    def _read_loop(self) -> None:
+        while True:
+            try:
+                data = self._sock.recv(_MAX_MSG)
+            except OSError:
+                data = b""
+            if not data:
+                if not self._closed:
+                    code = self.proc.poll()
+                    self._io_error = self._io_error or f"the base guard exited (status {code})"
+                return
+            kind, body = data[:1], data[1:]
+            if kind == b"F" and len(body) == _FEEDBACK.size:
+                callback = self.on_speeds
+                if callback is not None:
+                    callback(*_FEEDBACK.unpack(body))
+            elif kind == b"I":
+                try:
+                    self._info = json.loads(body)
+                except ValueError:
+                    pass
+            elif kind == b"T" and len(body) == _SILENCE.size:
+                self.guard_stops += 1
+                self._last_speeds = (0.0, 0.0)
+                callback = self.on_stopped
+                if callback is not None:
+                    silent = _SILENCE.unpack(body)[0]
+                    callback(f"the guard stopped the wheels: no set-point for {silent:.3f} s")
+            elif kind == b"L":
+                self._io_error = body.decode("utf-8", "replace")
+
+    def _kill(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+            try:
+                self.proc.wait(timeout=2.0)
+            except subprocess.TimeoutExpired:
+                pass
+        try:
+            self._sock.close()
+        except OSError:
+            pass
+
+
+class GuardedBase(SpeedBase):
+    """A speed base whose serial port is owned by a guard process (see the module docstring).
+
+    ``GuardedBase.from_url(url, robot_model, clock, timeout=0.2)`` validates the URL with
+    the base's own driver, starts the guard, and waits for it to open the base.
+    """
+
+    @classmethod
+    def from_url(cls, url: DeviceURL, robot_model: RobotModelSection | None = None,
+                 clock: Clock | None = None, *, timeout: float = 0.2, linger: float = 0.5) -> "GuardedBase":
+        inner = driver_class("base", url.scheme)
+        if not (isinstance(inner, type) and issubclass(inner, SpeedBase) and inner.link_class is not None):
+            raise DeviceInitError(f"{url.text}: the {url.scheme}:// driver cannot run behind the base guard "
+                                  "(set failsafe.guard: false to run it in-process)")
+        options = inner.url_options(url)
+        limits, follow = inner.settings(options)
+        link = GuardLink(url.text, timeout, open_timeout=options.get("timeout", 1.0) + 10.0,
+                         where=url.text, linger=linger)
+        return cls(link, robot_model if robot_model is not None else RobotModelSection(), clock, limits, follow)
+
+
+# ---- the guard process ---------------------------------------------------------------------
+
+class Guard:
+    """The guard's loop around an open link (see the module docstring)."""
+
+    def __init__(self, sock: socket.socket, link, timeout: float, linger: float = 0.5):
+        self.sock, self.link, self.timeout, self.linger = sock, link, timeout, linger
+        self.stalls = 0
+        self.dropped = 0
+        self._moving = False
+        self._last = time.monotonic()
+        self._terminate = False
+        link.on_speeds = self._feedback
+
+    def _send(self, data: bytes) -> None:
+        try:
+            self.sock.send(data, socket.MSG_DONTWAIT)
+        except BlockingIOError:
+            self.dropped += 1  # a frozen client: what it misses is stale anyway
+        except OSError:
+            pass
+
+    def _feedback(self, v_l: float, v_r: float, dt: float) -> None:
+        self._send(b"F" + _FEEDBACK.pack(v_l, v_r, dt))
+
+    def terminate(self, *_args) -> None:
+        self._terminate = True
+
+    def serve(self) -> str:
+        """Run until the client closes, goes away, or the link fails; returns which."""
+        link, sock = self.link, self.sock
+        sock.setblocking(False)
+        next_info = time.monotonic()
+        while True:
+            if self._terminate:
+                link.close()
+                return "terminated"
+            if link.io_error is not None:
+                self._send(b"L" + f"{link.where}: serial link failed: {link.io_error}".encode())
+                link.close()
+                return "link failed"
+            now = time.monotonic()
+            if now >= next_info:
+                info = dict(link.info())
+                info.update(guard_stalls=self.stalls, guard_dropped=self.dropped)
+                self._send(b"I" + _json(info))
+                next_info = now + INFO_PERIOD
+            wait = min(next_info - now, 0.05)
+            if self._moving:
+                wait = min(wait, self._last + self.timeout - now)
+            try:
+                ready = select.select([sock], [], [], max(0.0, wait))[0]
+            except InterruptedError:
+                continue
+            if ready:
+                outcome = self._drain()
+                if outcome:
+                    return outcome
+            now = time.monotonic()
+            if self._moving and now - self._last >= self.timeout:
+                link.stop()
+                self._moving = False
+                self.stalls += 1
+                self._send(b"T" + _SILENCE.pack(now - self._last))
+
+    def _drain(self) -> str | None:
+        link = self.link
+        while True:
+            try:
+                data = self.sock.recv(_MAX_MSG)
+            except BlockingIOError:
+                return None
+            except OSError:
+                data = b""
+            if not data:  # the control process is gone: zero now, zero for a while, close
+                link.stop()
+                time.sleep(self.linger)
+                link.close()
+                return "client gone"
+            kind = data[:1]
+            self._last = time.monotonic()
+            if kind == b"S" and len(data) == 1 + _SPEEDS.size:
+                v_l, v_r = _SPEEDS.unpack_from(data, 1)
+                if math.isfinite(v_l) and math.isfinite(v_r):
+                    link.set_speeds(v_l, v_r)
+                    self._moving = (v_l, v_r) != (0.0, 0.0)
+                else:
+                    link.stop()
+                    self._moving = False
+            elif kind == b"Z":
+                link.stop()
+                self._moving = False
+            elif kind == b"C":
+                link.close()
+                return "closed"
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m drivers.base_guard",
+                                     description="Own a motor base's serial port for qbot run; stop the wheels "
+                                                 "when the control process goes silent (started by qbot run).")
+    parser.add_argument("--fd", type=int, required=True, help="file descriptor of the socketpair end")
+    parser.add_argument("--timeout", type=float, required=True, help="s without a set-point while moving")
+    parser.add_argument("--linger", type=float, default=0.5, help="s of zero speed after the client is gone")
+    parser.add_argument("url", help="the base's device URL")
+    args = parser.parse_args(argv)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    sock = socket.socket(fileno=args.fd)
+    try:
+        url = parse_url(args.url)
+        inner = driver_class("base", url.scheme)
+        link = inner.open_link(url)
+    except QbotError as exc:
+        try:
+            sock.send(b"E" + str(exc).encode())
+        except OSError:
+            pass
+        return 2
+    guard = Guard(sock, link, args.timeout, args.linger)
+    signal.signal(signal.SIGTERM, guard.terminate)
+    signal.signal(signal.SIGHUP, guard.terminate)
+    info = dict(link.info())
+    info["guard_pid"] = os.getpid()
+    sock.send(b"R" + _json(info))
+    try:
+        outcome = guard.serve()
+    finally:
+        link.close()
+    return 3 if outcome == "link failed" else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
