@@ -307,7 +307,37 @@ def cmd_run(args) -> int:
           f"{result['overruns']} overruns; fre {s.get('fre', 0.0):.2f} %"
           + (f", LE {s['le']:.3f} m" if s.get("le") is not None else "")
           + (f"; log {result['log']}" if result["log"] else ""))
+    faults = result["faults"]
+    for line in format_faults(faults):
+        print(f"robot {result['robot']}: {line}")
+    if faults["log_error"] is not None:
+        print(f"qbot run: error: the trial log failed: {faults['log_error']}", file=sys.stderr)
+        return 3
     return 0
+
+
+def format_faults(faults: dict) -> list[str]:
+    """What went wrong in a run, for people: failsafe transitions, devices, the log."""
+    lines = []
+    stops = [tr for tr in faults["transitions"] if tr["to"] != "RUN"]
+    if stops:
+        causes = sorted({tr["cause"] for tr in stops})
+        lines.append(f"failsafe: {len(faults['transitions'])} transition(s), causes {', '.join(causes)}; "
+                     f"ended in {faults['final_mode']}" + (f" ({faults['final_cause']})" if faults["final_cause"] else ""))
+    events = faults["device_events"]
+    for kind in sorted({e["device"] for e in events}):
+        mine = [e for e in events if e["device"] == kind]
+        counts = {name: sum(1 for e in mine if e["event"] == name) for name in ("lost", "reopened", "guard_stop")}
+        parts = [f"{n} {name.replace('_', ' ')}" for name, n in counts.items() if n]
+        last = mine[-1]
+        lines.append(f"{kind}: {', '.join(parts) or mine[-1]['event']}; last: {last['event']}: {last['detail']}")
+    if faults["invalid_readings"]:
+        lines.append(f"sensor: {faults['invalid_readings']} reading(s) outside the plausible range dropped")
+    if faults["log_error"] is not None:
+        after = faults.get("log_error_detected_after")
+        lines.append("log: writing failed" + (f" (seen {after:.2f} s after the failed write)" if after is not None else "")
+                     + f": {faults['log_error']}; the rest of the run is not logged")
+    return lines
 
 
 def cmd_log(args) -> int:

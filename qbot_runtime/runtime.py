@@ -185,7 +185,8 @@ class RobotRuntime:
         self.invalid_readings = 0
         self.signal_bounds = signal_range(self.sc)
         self.log_error: str | None = None
-        self.log_error_t: float | None = None
+        self.log_error_t: float | None = None  #: when the loop saw the log fail (its clock)
+        self.log_error_detected_after: float | None = None  #: s from the failed write to the loop seeing it
         self._created_log = False
         self._guard_stops_seen = 0
 
@@ -286,6 +287,7 @@ class RobotRuntime:
         log = self.log
         if log is not None and self.log_error is None and log.error is not None:
             self.log_error, self.log_error_t = str(log.error), t
+            self.log_error_detected_after = t - log.error_time if log.error_time is not None else None
             self._warn(f"the trial log cannot be written ({self.log_error}): failsafe.log_error = "
                        f"{self.sc.failsafe.log_error}")
         return {"lost": lost, "base_age": base_age, "log_ok": self.log_error is None}
@@ -339,6 +341,7 @@ class RobotRuntime:
         if restart:
             self.restart.clear()
         devices = self._device_state(t)
+        self._drain_events()  # a device lost while sensing is logged before the transition it causes
         dec, command = self.supervisor.decide(inp, out, restart, devices)
         # the step fired only if the last mode was RUN; a lost radio takes no packet
         tx = self.node.act(out, command, hold=dec.mode is Mode.HOLD)
@@ -446,7 +449,8 @@ class RobotRuntime:
                     {"t": tr.t, "from": tr.from_mode.name, "to": tr.to_mode.name, "cause": str(tr.cause)}
                     for tr in fs.transitions[-50:]],
                 "device_events": self.events[-50:], "invalid_readings": self.invalid_readings,
-                "log_error": self.log_error, "log_error_t": self.log_error_t}
+                "log_error": self.log_error, "log_error_t": self.log_error_t,
+                "log_error_detected_after": self.log_error_detected_after}
 
     def close_devices(self) -> None:
         for kind in ("base", "sensor", "mocap", "radio"):

@@ -302,8 +302,12 @@ class TrialLog:
                 self._writer.add_metadata(name, data)
             self._sync()
         except Exception as exc:
-            self._file.close()
-            raise ConfigError(f"cannot write the log file: {exc}", source=str(self.path)) from None
+            try:
+                self._file.close()  # flushes Python's buffer: fails again on a full device
+            except OSError:
+                pass
+            reason = exc.strerror if isinstance(exc, OSError) and exc.strerror else exc
+            raise ConfigError(f"cannot write the log file: {reason}", source=str(self.path)) from None
         self._queue: queue.Queue = queue.Queue(maxsize=queue_size)
         self._lock = threading.Lock()  # guards the counters touched by callers' threads
         self._queued = self._dropped = 0
@@ -312,6 +316,7 @@ class TrialLog:
         self._file_bytes = self._file.tell()
         self._channels: dict[str, int] = {}
         self._error: BaseException | None = None
+        self.error_time: float | None = None  #: ``clock()`` when writing first failed
         self._closed = False
         self._close_lock = threading.Lock()
         self._thread = threading.Thread(target=self._run, name=f"trial-log:{self.path.name}",
@@ -519,6 +524,7 @@ class TrialLog:
                     self._flushes += 1
                     last_flush, dirty = clock(), False
             except Exception as exc:  # disk full, I/O error: keep draining, report on flush/close
+                self.error_time = clock()
                 self._error = exc
                 dirty = False
                 if isinstance(item, _Flush):

@@ -17,9 +17,15 @@ then writes, into the output folder, a copy of the scenario, a fresh 32-byte sig
 simulation draw) and one robot file per robot (``robot<ID>.yaml``) whose device URLs point
 at those emulators. :meth:`Emulation.start` returns once every emulator runs.
 
-Faults for tests and rehearsals: :attr:`Emulation.mocap_faults` (a robot's rigid body
-missing, untracked, NaN or offset), a base emulator's ``muted`` flag (Kobuki: no feedback;
-Create: ``paused``), :meth:`~sim_backend.realtime.RealtimeWorld.teleport`.
+The robot files name the serial devices by stable names, ``OUT/dev/robot<ID>-radio``,
+``-base`` and ``-sensor``: symbolic links to the ptys, as udev rules give a robot
+``/dev/qbot-radio``. :meth:`Emulation.unplug` and :meth:`Emulation.replug` take a device
+away and bring a new one back under the same name (a USB adapter that re-enumerates).
+
+Other faults for tests and rehearsals: :attr:`Emulation.mocap_faults` (a robot's rigid
+body missing, untracked, NaN or offset), :attr:`Emulation.signal_faults` (a signal module
+printing a fixed value), a base emulator's ``muted`` flag (Kobuki: no feedback; Create:
+``paused``), :meth:`~sim_backend.realtime.RealtimeWorld.teleport`.
 """
 
 from __future__ import annotations
@@ -41,6 +47,7 @@ from .signal_emulator import SignalModuleEmulator
 from .xbee_emulator import XBeeAir, XBeeModuleEmulator
 
 BASES = ("kobuki", "create")
+SERIAL_KINDS = ("radio", "base", "sensor")
 
 
 class Emulation:
@@ -68,12 +75,15 @@ class Emulation:
         #: fault injection per robot id: "silent" (no rigid body in the frames), "invalid"
         #: (tracking-valid flag off), "nan" (a NaN pose), or (dx, dy) added to the pose
         self.mocap_faults: dict[int, object] = {}
+        #: fault injection per robot id: the signal module prints this value instead of the field's
+        self.signal_faults: dict[int, float] = {}
         self.devices: list = []
         self.robot_files: dict[int, Path] = {}
         self.xbees: dict[int, XBeeModuleEmulator] = {}
         self.bases: dict = {}
         self.sensors: dict[int, SignalModuleEmulator] = {}
         self.natnet: NatNetServer | None = None
+        self._tables = {"radio": self.xbees, "base": self.bases, "sensor": self.sensors}
 
     def start(self) -> "Emulation":
         sc = self.sc
@@ -86,19 +96,10 @@ class Emulation:
             self.natnet = NatNetServer(self._bodies, natnet_version=self.natnet_version,
                                        rate_hz=self.mocap_rate, host="127.0.0.1")
             self._start(self.natnet)
+            (self.out / "dev").mkdir(parents=True, exist_ok=True)
             for rid in ids:
-                xb = XBeeModuleEmulator(air, (lambda rid=rid: self.world.hand(rid)),
-                                        address64=0x0013A20040000000 + rid, baud=115200, api_mode=2,
-                                        node_id=f"qbot{rid}")
-                self.xbees[rid] = self._start(xb)
-                setter = (lambda vl, vr, rid=rid: self.world.set_wheel_speeds(rid, vl, vr))
-                getter = (lambda rid=rid: self.world.wheel_speeds(rid))
-                if self.base_kind == "kobuki":
-                    self.bases[rid] = self._start(KobukiEmulator(setter, getter))
-                else:
-                    self.bases[rid] = self._start(CreateEmulator(setter, getter))
-                self.sensors[rid] = self._start(SignalModuleEmulator(
-                    (lambda rid=rid: self.world.reading(rid)), rate_hz=self.sensor_rate))
+                for kind in SERIAL_KINDS:
+                    self.replug(kind, rid)
             self._write_files()
         except BaseException:
             self.close()
@@ -108,6 +109,55 @@ class Emulation:
     def _start(self, dev):
         dev.start()
         self.devices.append(dev)
+        return dev
+
+    # -- serial devices under stable names (as udev rules give them) ------------------------
+    def device_path(self, kind: str, rid: int) -> Path:
+        """The stable name of a robot's serial device: ``OUT/dev/robot<ID>-<kind>``, a
+        symbolic link to the emulator's pty (the robot files use these names)."""
+        return self.out / "dev" / f"robot{rid}-{kind}"
+
+    def _make(self, kind: str, rid: int):
+        if kind == "radio":
+            return XBeeModuleEmulator(self.air, (lambda: self.world.hand(rid)), address64=0x0013A20040000000 + rid,
+                                      baud=115200, api_mode=2, node_id=f"qbot{rid}")
+        if kind == "sensor":
+            return SignalModuleEmulator((lambda: self._reading(rid)), rate_hz=self.sensor_rate)
+        setter = (lambda vl, vr: self.world.set_wheel_speeds(rid, vl, vr))
+        getter = (lambda: self.world.wheel_speeds(rid))
+        return KobukiEmulator(setter, getter) if self.base_kind == "kobuki" else CreateEmulator(setter, getter)
+
+    def _reading(self, rid: int) -> float:
+        fault = self.signal_faults.get(rid)
+        return self.world.reading(rid) if fault is None else float(fault)
+
+    def unplug(self, kind: str, rid: int) -> None:
+        """The device goes away, as a USB adapter that is pulled: its pty closes and its
+        stable name disappears."""
+        table = self._tables[kind]
+        dev = table.pop(rid, None)
+        if dev is not None:
+            dev.close()
+            self.devices.remove(dev)
+        try:
+            self.device_path(kind, rid).unlink()
+        except FileNotFoundError:
+            pass
+
+    def replug(self, kind: str, rid: int):
+        """A new device (a new pty) under the same stable name, as after a re-enumeration."""
+        if rid in self._tables[kind]:
+            self.unplug(kind, rid)
+        dev = self._start(self._make(kind, rid))
+        self._tables[kind][rid] = dev
+        link = self.device_path(kind, rid)
+        tmp = link.with_name(link.name + ".new")
+        try:
+            tmp.unlink()
+        except FileNotFoundError:
+            pass
+        os.symlink(dev.port, tmp)
+        os.replace(tmp, link)
         return dev
 
     def _bodies(self):
@@ -136,11 +186,11 @@ class Emulation:
         base_scheme = "kobuki" if self.base_kind == "kobuki" else "create"
         for r in self.sc.robots:
             devices = DevicesSection(
-                radio=f"xbee://{self.xbees[r.id].port}?baud=115200&mode=api2",
+                radio=f"xbee://{self.device_path('radio', r.id)}?baud=115200&mode=api2",
                 mocap=(f"natnet://127.0.0.1?rigid_body=qbot{r.id}&up=y&local=127.0.0.1"
                        f"&command_port={self.natnet.command_port}"),
-                sensor=f"serial-sensor://{self.sensors[r.id].port}?baud=115200",
-                base=f"{base_scheme}://{self.bases[r.id].port}",
+                sensor=f"serial-sensor://{self.device_path('sensor', r.id)}?baud=115200",
+                base=f"{base_scheme}://{self.device_path('base', r.id)}",
             )
             rf = RobotFile(robot_id=r.id, scenario="scenario.yaml", devices=devices,
                            overrides=self.overrides, security=SecuritySection(key_file="team.key"))
