@@ -33,6 +33,14 @@ definition again (at most once a second). :meth:`NatNetMocap.latest` only takes 
 under a lock and never waits on I/O. Malformed datagrams are dropped and counted in
 :attr:`NatNetMocap.counters`; nothing from the network raises out of the thread.
 
+Only the configured server is believed: a datagram is used (handshake answers included)
+only when it comes from SERVER's address (resolved once when opening) and from its command
+port or a data port (the URL's ``data_port`` or the one NAT_SERVERINFO announces), the
+ports Motive sends from. Anything else, a spoofed frame in the multicast group or a
+datagram sent to the command socket from another program, is dropped and counted in
+``counters.foreign`` (and ``counters.foreign_sources``, the first few ``ip:port``), never
+parsed. Name the server in the URL by the address it sends from on the robots' network.
+
 Planar pose
 -----------
 The robot's heading is its rigid body's +X axis (create the body in Motive with the
@@ -91,6 +99,8 @@ class MocapCounters:
     poses: int = 0  #: frames that held our rigid body
     missing: int = 0  #: frames without our rigid body
     dropped: int = 0  #: malformed datagrams dropped
+    foreign: int = 0  #: datagrams from anywhere but the configured server, dropped unread
+    foreign_sources: Counter = field(default_factory=Counter)  #: "ip:port" -> datagrams (the first 16 sources)
     messages: Counter = field(default_factory=Counter)  #: well-formed datagrams by message id
     keepalives: int = 0  #: keep-alives sent
     errors: Counter = field(default_factory=Counter)  #: drops and failures by reason
@@ -192,6 +202,8 @@ class NatNetMocap(Mocap):
         self.multicast = multicast
         self._now = clock.now if clock is not None else time.monotonic
         self._server = (server, int(command_port))
+        self._data_port = int(data_port)
+        self._server_ip: str | None = None  # resolved when opening
         self._timeout = float(timeout)
         self._keepalive_interval = float(keepalive_interval)
         self.counters = MocapCounters()
@@ -213,6 +225,7 @@ class NatNetMocap(Mocap):
         self._cmd: socket.socket | None = None
         self._data: socket.socket | None = None
         try:
+            self._server_ip = self._resolve_server(server)
             self._open_sockets(local, int(data_port))
             self._handshake()
             self._resolve(rigid_body)
@@ -244,6 +257,30 @@ class NatNetMocap(Mocap):
                    timeout=url.option("timeout", 2.0, float), clock=clock, url=url.text)
 
     # ------------------------------------------------------------------ opening
+
+    def _resolve_server(self, server: str) -> str:
+        try:
+            return socket.gethostbyname(server)
+        except (OSError, UnicodeError) as exc:
+            raise DeviceInitError(f"{self.url}: cannot resolve the NatNet server {server!r}: {exc}") from None
+
+    def from_server(self, source) -> bool:
+        """Whether a datagram from ``source`` (ip, port) comes from the configured server."""
+        if source is None:
+            return True  # a datagram handed in without its source (parser tests)
+        ip, port = source[0], source[1]
+        if ip != self._server_ip:
+            return False
+        si = self.server_info
+        return port in (self._server[1], self._data_port) or (si is not None and port == si.data_port)
+
+    def _foreign(self, source) -> None:
+        c = self.counters
+        c.foreign += 1
+        name = f"{source[0]}:{source[1]}"
+        if name in c.foreign_sources or len(c.foreign_sources) < 16:
+            c.foreign_sources[name] += 1
+        c.errors["datagram from a foreign source"] += 1
 
     def _open_sockets(self, local: str, data_port: int) -> None:
         try:
@@ -286,7 +323,10 @@ class NatNetMocap(Mocap):
                 readable, _, _ = select.select([self._cmd], [], [], max(0.0, min(next_send, deadline) - now))
             except (OSError, ValueError) as exc:
                 raise DeviceInitError(f"{self.url}: waiting for {what}: {exc}") from None
-            for datagram in self._drain(self._cmd) if readable else ():
+            for datagram, source in self._drain(self._cmd) if readable else ():
+                if not self.from_server(source):
+                    self._foreign(source)
+                    continue
                 try:
                     msg_id, payload = nn.split_packet(datagram)
                 except PacketError as exc:
@@ -333,11 +373,11 @@ class NatNetMocap(Mocap):
 
     # ------------------------------------------------------------------ the reader thread
 
-    def _drain(self, sock: socket.socket) -> list[bytes]:
+    def _drain(self, sock: socket.socket) -> list[tuple[bytes, tuple]]:
         out = []
         while True:
             try:
-                out.append(sock.recv(65536))
+                out.append(sock.recvfrom(65536))
             except (BlockingIOError, InterruptedError):
                 return out
             except OSError as exc:  # e.g. ICMP port unreachable reported on a UDP socket
@@ -349,9 +389,16 @@ class NatNetMocap(Mocap):
         reason = str(exc).split(":", 1)[0]
         self.counters.errors[reason] += 1
 
-    def handle_datagram(self, datagram: bytes) -> None:
-        """Parse one datagram as the reader thread does; malformed ones are counted, never raised."""
+    def handle_datagram(self, datagram: bytes, source=None) -> None:
+        """Parse one datagram as the reader thread does; malformed ones are counted, never raised.
+
+        ``source`` is the (ip, port) it came from: one that is not the configured server's
+        (see the module docstring) is counted in ``counters.foreign`` and not parsed.
+        """
         self.counters.datagrams += 1
+        if not self.from_server(source):
+            self._foreign(source)
+            return
         try:
             msg_id, payload = nn.split_packet(datagram)
             if msg_id == nn.NAT_FRAMEOFDATA:
@@ -409,8 +456,8 @@ class NatNetMocap(Mocap):
                 self._stop.wait(_WAKE)
                 continue
             for sock in readable:
-                for datagram in self._drain(sock):
-                    self.handle_datagram(datagram)
+                for datagram, source in self._drain(sock):
+                    self.handle_datagram(datagram, source)
             if self.multicast is None and time.monotonic() - self._last_keepalive >= self._keepalive_interval:
                 self._last_keepalive = time.monotonic()
                 self._send(nn.request(nn.NAT_KEEPALIVE), "NAT_KEEPALIVE")
@@ -445,6 +492,7 @@ class NatNetMocap(Mocap):
             "tracked": tracked,
             "frames": self.counters.frames,
             "dropped": self.counters.dropped,
+            "foreign": self.counters.foreign,
             "last_server_timestamp": self.last_server_timestamp,
         }
 

@@ -565,3 +565,60 @@ def test_driver_never_raises_and_counts_every_datagram(closed_drivers, version, 
     mocap.handle_datagram(good)
     s = mocap.latest()
     assert s is not None and s.valid and (s.x, s.y, s.yaw) == pytest.approx((1.25, -0.5, 0.75), abs=1e-6)
+
+
+# --------------------------------------------------------------------------- only the configured server
+
+def test_frames_from_a_foreign_source_are_never_used(closed_drivers):
+    mocap = closed_drivers[(4, 1)]
+    srv = NatNetServer(lambda: [], natnet_version=(4, 1))
+    try:
+        server_ip, command_port = mocap._server
+        data_port = mocap.server_info.data_port
+        mocap.latest()
+        before = mocap.counters.foreign
+        fake = srv.frame([(1, "qbot1", 99.0, 99.0, 0.0, True)], 10**6, 0.1)
+        for source in (("127.0.0.2", data_port), ("127.0.0.1", data_port + 1), ("10.1.2.3", command_port)):
+            mocap.handle_datagram(fake, source)
+        assert mocap.latest() is None and mocap.last_frame_number != 10**6
+        assert mocap.counters.foreign == before + 3
+        assert mocap.counters.foreign_sources["127.0.0.2:%d" % data_port] >= 1
+        # the same frame from the server's data port, or its command port, is a pose
+        for source in ((server_ip, data_port), (server_ip, command_port)):
+            mocap.handle_datagram(fake, source)
+            s = mocap.latest()
+            assert s is not None and (s.x, s.y) == pytest.approx((99.0, 99.0))
+        assert mocap.counters.foreign == before + 3
+    finally:
+        srv.close()
+
+
+def test_a_foreign_sender_on_the_wire_is_counted_and_the_server_still_heard(server):
+    """Frames with the robot at (99, 99) sent to the driver's socket (unicast) or into the
+    group (multicast) from another socket: counted as foreign, never the robot's pose."""
+    with open_device("mocap", url_for(server, "qbot1")) as mocap:
+        assert wait_for(mocap.latest)
+        fake = server.frame([(1, "qbot1", 99.0, 99.0, 0.0, True)], 10**6, 0.0)
+        if server.multicast:
+            dest = (server.multicast, server.data_port)
+        else:
+            dest = mocap._cmd.getsockname()
+        intruder = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            intruder.bind(("127.0.0.1", 0))
+            name = "127.0.0.1:%d" % intruder.getsockname()[1]
+            if server.multicast:
+                intruder.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, socket.inet_aton("127.0.0.1"))
+                intruder.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, 0)
+            seen = []
+            for _ in range(50):
+                intruder.sendto(fake, dest)
+                if (s := mocap.latest()) is not None:
+                    seen.append(s)
+                time.sleep(0.002)
+            assert wait_for(lambda: mocap.counters.foreign >= 50)
+        finally:
+            intruder.close()
+        assert mocap.counters.foreign_sources[name] >= 50
+        assert seen and all(s.x == pytest.approx(1.25) for s in seen)  # the server's pose only
+        assert mocap.last_frame_number != 10**6 and mocap.info()["foreign"] >= 50
