@@ -185,6 +185,7 @@ def test_close_is_idempotent_and_final(group):
     ("udp://239.255.42.100:15500?max_payload=0", "max_payload"),
     ("udp://239.255.42.100:15500?max_payload=70000", "max_payload"),
     ("udp://239.255.42.100:15500?rcvbuf=-1", "rcvbuf"),
+    ("udp://239.255.42.100:15500?max_batch=0", "max_batch"),
     ("udp://239.255.42.100:15500?bogus=1", "unknown option"),
     ("udp://239.255.42.100:15500?peers=127.0.0.1:1", "unknown option"),
     ("udp://localhost:15500?peers=127.0.0.1:15501", "IPv4"),
@@ -210,3 +211,69 @@ def test_bind_failure_is_a_device_init_error():
             open_device("radio", f"udp://127.0.0.1:{port}?peers=127.0.0.1:{port + 1 if port < 65535 else 1}")
     with pytest.raises(DeviceInitError, match="cannot open"):  # not a local interface address
         UdpRadio("239.255.42.101", free_port(), iface="192.0.2.1")
+
+
+# -- floods (issue 9, item 3) ------------------------------------------------------------------
+@pytest.fixture
+def pair():
+    """A unicast radio and its one peer, a plain socket at the peer's address."""
+    port, peer_port = free_port(), free_port()
+    peer = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    peer.bind(("127.0.0.1", peer_port))
+    radio = open_device("radio", f"udp://127.0.0.1:{port}?peers=127.0.0.1:{peer_port}")
+    yield radio, peer
+    radio.close()
+    peer.close()
+
+
+def _sent_in_order(peer, radio, n, start=0):
+    for i in range(start, start + n):
+        peer.sendto(b"frame %04d" % i, radio.address)
+
+
+def test_poll_reads_at_most_its_limit_and_leaves_the_rest_queued(pair):
+    radio, peer = pair
+    _sent_in_order(peer, radio, 10)
+    got = []
+    end = time.monotonic() + WAIT
+    while not got and time.monotonic() < end:
+        got = radio.poll(limit=3)
+    assert [d for d, _ in got] == [b"frame 0000", b"frame 0001", b"frame 0002"]
+    assert radio.counters.received == 3
+    rest = collect(radio, 7)
+    assert [d for d, _ in rest] == [b"frame %04d" % i for i in range(3, 10)]
+    assert radio.poll(limit=0) == []
+
+
+def test_a_flood_is_dropped_by_the_kernel_and_counted(pair):
+    radio, peer = pair
+    rcvbuf = radio._rx.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
+    assert 32768 <= rcvbuf <= 2 * 32768  # the small default (Linux doubles what is asked)
+    n = 3000  # far more than the queue holds, sent before anything is read
+    _sent_in_order(peer, radio, n)
+    got = []
+    while True:  # read everything the kernel kept
+        batch = radio.poll()
+        if not batch:
+            break
+        got += batch
+    kept = len(got)
+    assert 0 < kept < n and [d for d, _ in got] == [b"frame %04d" % i for i in range(kept)]
+    # the kernel's count rides on the datagrams queued after the drops: send one more
+    _sent_in_order(peer, radio, 1, start=n)
+    (last, _), = collect(radio, 1)
+    assert last == b"frame %04d" % n
+    assert radio.kernel_drops == n - kept and radio.counters.errors["kernel_drops"] == n - kept
+    assert radio.counters.received == kept + 1
+
+
+def test_unicast_drops_datagrams_from_anyone_but_its_peers(pair):
+    radio, peer = pair
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as stranger:
+        stranger.bind(("127.0.0.1", 0))
+        for _ in range(5):
+            stranger.sendto(b"not a peer", radio.address)
+        peer.sendto(b"from the peer", radio.address)
+        got = collect(radio, 1)
+    assert [d for d, _ in got] == [b"from the peer"]
+    assert radio.counters.errors["not_a_peer"] == 5 and radio.counters.received == 1

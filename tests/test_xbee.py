@@ -628,3 +628,55 @@ def test_traffic_beyond_a_slow_line_is_dropped_not_delayed(lab):
     drained = time.monotonic() - t_sent
     assert c.write_overflow > 0 and len(got) == c.rx_delivered
     assert drained < 600 * 10 / 9600 + 1.0, drained  # at most a buffer's worth was queued
+
+
+# ============================================================================ floods (issue 9)
+
+def test_poll_limit_and_a_bounded_receive_queue(lab):
+    """Frames nobody polls: the queue keeps the newest rx_queue of them and counts the rest;
+    poll(limit) hands out the oldest of those and leaves the others queued."""
+    air = lab.air(queue_limit=64)
+    a, b = lab.module(air, (0.0, 0.0), A1), lab.module(air, (1.0, 0.0), A2)
+    ra, rb = lab.radio(a), lab.radio(b, "rx_queue=8")
+    for i in range(20):
+        ra.send(bytes([i]) * 10)
+    assert wait_for(lambda: rb.counters.received == 20)
+    assert rb.counters.rx_overflow == 12 and rb.counters.errors["rx_overflow"] == 12
+    assert [p[0] for p, _ in rb.poll(limit=3)] == [12, 13, 14]
+    assert [p[0] for p, _ in rb.poll()] == [15, 16, 17, 18, 19]
+    assert rb.poll(limit=5) == []
+
+
+def test_a_flood_on_the_serial_line_stays_bounded_and_counted(lab):
+    """Thousands of receive frames (and junk) written onto the robot's line faster than any
+    air or UART could carry them: the queue never holds more than rx_queue, every frame is
+    counted, and a neighbour's frames sent after the flood are among those kept."""
+    air = lab.air(queue_limit=64)
+    rx_mod, neighbour = lab.module(air, (0.0, 0.0), A1), lab.module(air, (1.0, 0.0), A2)
+    r = lab.radio(rx_mod, "rx_queue=32")
+    rn = lab.radio(neighbour)
+    rng = np.random.default_rng(9)
+    flood_frame = xf.build_frame(xf.zigbee_receive_packet(A4, 0x0004, rng.bytes(50)), 2)
+    chunk = (flood_frame + rng.bytes(7).replace(b"\x7e", b"\x00").replace(b"\x7d", b"\x00")) * 50
+    n_chunks = 40
+    for _ in range(n_chunks):
+        assert wait_for(lambda: rx_mod.inject_serial(chunk), 5.0)
+    longest = 0
+    assert wait_for(lambda: r.counters.received >= 50 * n_chunks)
+    for i in range(5):
+        rn.send(b"neighbour %d" % i)
+    got = []
+
+    def drained():
+        nonlocal longest
+        longest = max(longest, len(r._rx))
+        got.extend(r.poll(limit=16))
+        return sum(p.startswith(b"neighbour") for p, _ in got) == 5
+    assert wait_for(drained)
+    c = r.counters
+    assert longest <= 32
+    # every frame is accounted for: handed out, still queued, or dropped and counted (a chunk
+    # the pty took only in part is written again, so the flood may hold a few more frames)
+    assert c.received >= 50 * n_chunks + 5 and c.rx_overflow == c.received - len(got) - len(r._rx)
+    assert c.rx_overflow >= 50 * n_chunks - 32 and c.junk_bytes >= 7 * 50 * n_chunks
+    assert [p for p, meta in got if meta.source == f"{A2:016X}"] == [b"neighbour %d" % i for i in range(5)]
