@@ -39,9 +39,14 @@ from .schema import apply_override, build, key, non_negative, positive, probabil
 Vec2 = tuple[float, float]
 
 
+MIN_DT, MAX_DT = 1e-5, 0.1  #: s; the loop period a robot and the simulator accept
+MAX_STEPS = 1e9  #: steps of one run (duration / dt)
+MAX_PARTICLES = 100_000_000  #: N; memory decides below that (qbot_runtime.limits)
+
+
 @dataclass(frozen=True)
 class SimSection:
-    dt: float = key(0.001, "control and simulation period in s (Table 1: 0.001)", (positive, "must be > 0"))
+    dt: float = key(0.001, "control and simulation period in s (Table 1: 0.001); 1e-5 to 0.1 (100 kHz to 10 Hz)", (lambda v: MIN_DT <= v <= MAX_DT, f"must be in [{MIN_DT:g}, {MAX_DT:g}] s"))
     duration: float = key(20.0, "simulated time of one run in s (Table 1: 20)", (positive, "must be > 0"))
     seed: int = key(0, "base seed; run k of `qbot sim --runs N` uses seed + k")
     record_every: float = key(0.05, "interval in s between recorded trajectory samples", (positive, "must be > 0"))
@@ -111,7 +116,7 @@ class PaperRow:
 
 @dataclass(frozen=True)
 class ParticleFilterSection:
-    particles: int = key(10000, "N (Table 2)", (positive, "must be > 0"))
+    particles: int = key(10000, "N (Table 2); at most 1e8, and what the machine's memory holds (about 160 bytes a particle)", (lambda v: 0 < v <= MAX_PARTICLES, f"must be in 1..{MAX_PARTICLES}"))
     noise_variance: float = key(5.0, "R of (11) and (12)", (positive, "must be > 0"))
     predict_noise: Literal["uniform", "gaussian", "none"] = key("uniform", "'rand' of (11): uniform on [0,1] (paper), gaussian or none")
     resample_threshold: float = key(0.5, "resample when ESS < this x N; 1.0 resamples every step as the paper's text", (probability, "must be in [0, 1]"))
@@ -232,6 +237,8 @@ class Scenario:
         if self.sim.record_every < self.sim.dt:
             return "sim.record_every", "must be >= sim.dt"
         return None
+        if self.sim.duration / self.sim.dt > MAX_STEPS:
+            return "sim.duration", f"is {self.sim.duration / self.sim.dt:.3g} steps of sim.dt; at most {MAX_STEPS:g}"
 
     # -- derived -----------------------------------------------------------------------
     def robot(self, robot_id: int) -> RobotSection:
@@ -249,15 +256,29 @@ class Scenario:
         return int(math.floor(self.sim.duration / self.sim.dt + 1e-9))
 
 
+def read_text(path: str | Path) -> str:
+    """A configuration file's text; ConfigError naming the file if it is missing, unreadable
+    or not UTF-8."""
+    source = str(path)
+    try:
+        data = Path(path).read_bytes()
+    except FileNotFoundError:
+        raise ConfigError("file not found", source=source) from None
+    except IsADirectoryError:
+        raise ConfigError("is a folder, not a file", source=source) from None
+    except OSError as exc:
+        raise ConfigError(f"cannot read ({exc.strerror})", source=source) from None
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        line = data[:exc.start].count(b"\n") + 1
+        raise ConfigError(f"not UTF-8 text (byte 0x{data[exc.start]:02x} on line {line})", source=source) from None
+
+
 def load_scenario(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> Scenario:
     """Read, override and validate a scenario file. Raises ConfigError with file and key."""
     source = str(path)
-    try:
-        text = Path(path).read_text()
-    except FileNotFoundError:
-        raise ConfigError("file not found", source=source) from None
-    except OSError as exc:
-        raise ConfigError(f"cannot read ({exc.strerror})", source=source) from None
+    text = read_text(path)
     try:
         data = yaml.safe_load(text)
     except yaml.YAMLError as exc:

@@ -1,0 +1,215 @@
+"""A radio flood (issue 9, item 3): the loop reads a bounded number of frames a tick, the rest
+is dropped and counted, nothing of the flood is accepted, and real neighbours still get in.
+
+Loopback only (127.0.0.1); the flood comes from a separate process. Nothing here asserts a
+time: that the loop keeps its rate under a flood is shown by
+``python -m qbot_runtime.bench_loop --flood forged|random``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import socket
+import subprocess
+import sys
+import time
+
+import pytest
+
+from qbot_runtime.failsafe import Mode
+from qbot_runtime.mavlink_codec import MavlinkCodec, load_key
+from qbot_runtime.node import RobotNode
+from qbot_runtime.packets import StateMessage
+from qbot_runtime.ports import Radio, RadioCounters, RadioMeta
+from qbot_runtime.robot_config import dump_robot_file, load_robot_config
+from qbot_runtime.runtime import RobotRuntime
+from sim_backend.world import SIM_SIGNING_START, World
+
+from .conftest import CONFIG, short_case1
+
+KEY = hashlib.sha256(b"flood test key").digest()
+WRONG = hashlib.sha256(b"the attacker's key").digest()
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class ListRadio(Radio):
+    """A radio whose poll() takes no limit and hands out everything queued (as the in-process
+    simulator's does)."""
+
+    def __init__(self):
+        self.queue: list = []
+        self.counters = RadioCounters()
+
+    def send(self, payload: bytes) -> None:
+        self.counters.sent += 1
+
+    def poll(self):
+        out, self.queue = self.queue, []
+        return out
+
+    @property
+    def max_payload(self) -> int:
+        return 84
+
+
+def _node(radio, codec_wall):
+    """Robot 1 of a short case 1 (3 robots, so the default budget is 2 x 2 + 4 = 8) behind
+    its simulated mocap, sensor and base, on ``radio``."""
+    w = World(short_case1(), 1)
+    n = w.nodes[0]
+    codec = MavlinkCodec(1, key=KEY, clock=codec_wall, team=(1, 2, 3), start=SIM_SIGNING_START - 1.0)
+    return RobotNode(n.core, n.mocap, n.sensor, n.base, radio, codec)
+
+
+def test_the_node_reads_at_most_its_budget_and_leaves_the_rest_to_the_radio():
+    port, peer_port = free_port(), free_port()
+    from drivers.udp_radio import UdpRadio
+
+    radio = UdpRadio("127.0.0.1", port, peers=[("127.0.0.1", peer_port)])
+    peer = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    peer.bind(("127.0.0.1", peer_port))
+    try:
+        node = _node(radio, lambda: SIM_SIGNING_START + 1.0)
+        assert node.rx_budget == 8
+        forger = MavlinkCodec(3, key=WRONG, clock=lambda: SIM_SIGNING_START + 1.0)
+        real = MavlinkCodec(2, key=KEY, clock=lambda: SIM_SIGNING_START + 1.0)
+        frames = [forger.encode(StateMessage(3, 0.0, (9.0, 9.0), (0, 0), (0, 0), i, i)) for i in range(30)]
+        frames.append(real.encode(StateMessage(2, 0.0, (4.0, 3.0), (0, 0), (15.0, 15.0), 1, 1)))
+        for f in frames:
+            peer.sendto(f, radio.address)
+        time.sleep(0.05)
+        inp = node.sense(0.0)
+        assert radio.counters.received == 8 and node.codec.counters.bad_signature == 8 and not inp.messages
+        ticks = 1
+        while not inp.messages and ticks < 10:
+            inp = node.sense(ticks * 0.001)
+            ticks += 1
+        assert ticks == 4  # 31 frames at 8 a tick: the real one comes out in the fourth
+        assert [m.sender for m in inp.messages] == [2] and inp.messages[0].position == (4.0, 3.0)
+        assert node.codec.counters.bad_signature == 30 and node.rx_over_budget == 0
+    finally:
+        radio.close()
+        peer.close()
+
+
+def test_from_a_radio_without_a_limit_the_frames_beyond_the_budget_are_dropped_and_counted():
+    radio = ListRadio()
+    wall = lambda: SIM_SIGNING_START + 1.0  # noqa: E731
+    node = _node(radio, wall)
+    real = MavlinkCodec(2, key=KEY, clock=wall)
+    junk = [(bytes([0xFD]) + bytes(40), RadioMeta(0.0, "x")) for _ in range(20)]
+    radio.queue = junk + [(real.encode(StateMessage(2, 0.0, (4.0, 3.0), (0, 0), (15.0, 15.0), 1, 1)),
+                           RadioMeta(0.0, "robot2"))]
+    inp = node.sense(0.0)
+    assert node.rx_over_budget == 21 - 8 and node.bad_packets == 7  # the newest 8 were decoded
+    assert [m.sender for m in inp.messages] == [2]
+
+
+# -- the real runtime on the emulators, flooded from another process ---------------------------
+FLOODER = r"""
+import json, socket, sys, time
+import numpy as np
+from qbot_runtime.mavlink_codec import MavlinkCodec
+from qbot_runtime.packets import StateMessage
+
+port, peer_port, key, seconds, x, y = int(sys.argv[1]), int(sys.argv[2]), bytes.fromhex(sys.argv[3]), \
+    float(sys.argv[4]), float(sys.argv[5]), float(sys.argv[6])
+rng = np.random.default_rng(2024)
+wrong = rng.bytes(32)
+forgers = {i: MavlinkCodec(i, key=wrong) for i in (2, 3)}
+pool = []
+for k in range(512):
+    sender = 2 + k % 2
+    pool.append(forgers[sender].encode(StateMessage(sender, 0.0, (float(rng.uniform(0, 4)), float(rng.uniform(0, 4))),
+                                                    (0.0, 0.0), (1.0, 1.0), k & 255, k & 255)))
+    pool.append(rng.bytes(int(rng.integers(8, 85))))
+
+def bound(p):
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
+    s.bind(("127.0.0.1", p))
+    return s
+
+legit, flood = bound(peer_port), bound(peer_port)  # the flood spoofs robot 2's own address
+codec = MavlinkCodec(2, key=key)
+dest = ("127.0.0.1", port)
+print("ready", flush=True)
+sent = legit_sent = 0
+t0 = time.monotonic()
+i = 0
+while time.monotonic() < t0 + seconds:  # one real frame of robot 2 among every 48 datagrams
+    legit.sendto(codec.encode(StateMessage(2, 0.0, (x, y), (0.0, 0.0), (2.0, 2.0), legit_sent & 255,
+                                           legit_sent & 255)), dest)
+    legit_sent += 1
+    for _ in range(47):
+        flood.sendto(pool[i], dest)
+        i = (i + 1) % len(pool)
+        sent += 1
+print(json.dumps({"sent": sent, "legit_sent": legit_sent}), flush=True)
+"""
+
+
+@pytest.fixture
+def emulation(tmp_path):
+    from sim_backend.emulate import Emulation
+
+    with Emulation(CONFIG / "paper_experiment.yaml", tmp_path / "dev", seed=3,
+                   overrides=["sim.dt=0.002", "particle_filter.particles=1000"]) as emu:
+        yield emu
+
+
+def test_the_runtime_keeps_running_under_a_flood_and_accepts_none_of_it(emulation, tmp_path):
+    port, peer_port = free_port(), free_port()
+    rc = load_robot_config(emulation.robot_files[1])
+    devices = dataclasses.replace(rc.file.devices, radio=f"udp://127.0.0.1:{port}?peers=127.0.0.1:{peer_port}")
+    path = rc.path.with_name("robot1-udp.yaml")
+    path.write_text(dump_robot_file(dataclasses.replace(rc.file, devices=devices)))
+    rc = load_robot_config(path)
+    r2 = next(r for r in rc.scenario.robots if r.id == 2)
+    key = load_key(rc.resolve(rc.file.security.key_file))
+    rt = RobotRuntime(rc, status=False)
+    with rt:
+        accepted = []
+        decode = rt.codec.decode
+
+        def recording(data, source=""):
+            msg = decode(data, source)
+            accepted.append(msg)
+            return msg
+
+        rt.codec.decode = recording  # what the node took, frame by frame
+        flooder = subprocess.Popen([sys.executable, "-c", FLOODER, str(port), str(peer_port), key.hex(), "2.0",
+                                    repr(r2.position[0]), repr(r2.position[1])],
+                                   stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        try:
+            assert flooder.stdout.readline().strip() == "ready", flooder.stderr.read()
+            rt.run(duration=2.5)
+            out, err = flooder.communicate(timeout=30)
+        finally:
+            if flooder.poll() is None:
+                flooder.kill()
+        radio = rt.devices["radio"]
+        kernel_drops = radio.kernel_drops
+        node, codec, st = rt.node, rt.codec, rt.stats
+    sent = json.loads(out.strip().splitlines()[-1])
+    c = codec.counters
+    assert st.ticks > 0 and sent["sent"] > 10 * st.ticks  # the flood was far more than the loop could read
+    # it completed and stayed in RUN throughout
+    assert rt.mode is Mode.RUN and rt.supervisor.failsafe.transition_count == 0
+    # the flood reached the decoder and none of it was taken
+    assert c.bad_signature > 0 and c.malformed > 0
+    assert 0 < c.accepted == len(accepted) <= sent["legit_sent"] and c.unsigned_accepted == 0
+    assert {m.sender for m in accepted} == {2}  # only forged frames claimed robot 3
+    assert all(m.position == pytest.approx(r2.position, abs=1e-6) for m in accepted)  # robot 2's real state
+    # a bounded amount of work a tick, and every datagram beyond it dropped and counted
+    decoded = c.accepted + c.dropped
+    assert node.rx_budget == 2 * (3 - 1) + 4 and decoded <= st.ticks * node.rx_budget
+    # (the flood ended half a second before the loop, so the kernel's count came with the last frames)
+    assert kernel_drops + node.rx_over_budget + decoded >= 0.95 * sent["sent"]
