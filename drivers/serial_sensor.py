@@ -1,7 +1,8 @@
 """The signal module on a serial line: readings o_r of the signal strength.
 
-URL: ``serial-sensor:///dev/ttyACM0?baud=115200`` with options ``baud`` (115200, 8N1),
-``timeout`` (1.0 s to wait for the first valid line on open) and ``max_line`` (64 bytes).
+URL: ``serial-sensor:///dev/ttyACM0?baud=115200`` with options ``baud`` (115200, 8N1; a
+standard rate from 9600 to 921600), ``timeout`` (1.0 s to wait for the first valid line on
+open, at most 60) and ``max_line`` (64 bytes, 8 to 4096). Unknown options are refused.
 
 Wire format: the module's microcontroller prints one ASCII line per sample::
 
@@ -37,6 +38,8 @@ from qbot_runtime.errors import DeviceInitError, DeviceIOError
 from qbot_runtime.ports import Clock, SignalSample, SignalSensor
 
 from .serial_link import close_serial, open_serial
+
+BAUDS = (9600, 19200, 38400, 57600, 115200, 230400, 460800, 921600)
 
 LINE = re.compile(rb"(\d{1,10}),([-+]?(?:\d+(?:\.\d*)?|\.\d+)(?:[eE][-+]?\d{1,3})?)\r?")
 
@@ -143,9 +146,17 @@ class SerialSignalSensor(SignalSensor):
 
     @classmethod
     def from_url(cls, url: DeviceURL, clock: Clock | None = None, **_context) -> "SerialSignalSensor":
-        return cls(url.path, clock, baud=url.option("baud", 115200, int),
-                   timeout=url.option("timeout", 1.0, float), max_line=url.option("max_line", 64, int),
-                   where=url.text)
+        return cls(url.path, clock, where=url.text, **cls.url_options(url))
+
+    @classmethod
+    def url_options(cls, url: DeviceURL) -> dict:
+        """The URL's options, validated (DeviceInitError), before anything opens."""
+        url.check_options(("baud", "timeout", "max_line"))
+        baud = url.option("baud", 115200, int)
+        if baud not in BAUDS:
+            raise DeviceInitError(f"{url.text}: option baud={baud} must be one of {', '.join(map(str, BAUDS))}")
+        return {"baud": baud, "timeout": url.number("timeout", 1.0, 0.0, 60.0),
+                "max_line": int(url.number("max_line", 64, 8, 4096, int))}
 
     def _now(self) -> float:
         return self.clock.now() if self.clock is not None else time.monotonic()

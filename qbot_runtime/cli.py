@@ -29,6 +29,7 @@ from pathlib import Path
 from . import __version__
 from .config import Scenario, load_scenario
 from .errors import ConfigError, QbotError
+from .limits import check_memory
 
 
 def _positive_int(text: str) -> int:
@@ -41,8 +42,29 @@ def _positive_int(text: str) -> int:
     return v
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with one-line errors: the command, the flag and the reason, exit status 2."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+MAX_SECONDS = 1e7  #: about 116 days: longer than any trial, short of an overflow
+
+
+def _seconds(text: str) -> float:
+    """A finite, positive number of seconds (argparse type): nan, inf, 0 and -1 refused."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected seconds, got {text!r}") from None
+    if not (0.0 < v <= MAX_SECONDS):  # NaN fails this too
+        raise argparse.ArgumentTypeError(f"must be a number of seconds in (0, {MAX_SECONDS:g}], got {text!r}")
+    return v
+
+
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="qbot", description="Multi-robot signal source localisation runtime (Pan et al. 2018).")
+    p = _Parser(prog="qbot", description="Multi-robot signal source localisation runtime (Pan et al. 2018).")
     p.add_argument("--version", action="version", version=f"qbot-runtime {__version__}")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
@@ -71,7 +93,7 @@ def _parser() -> argparse.ArgumentParser:
     e.add_argument("--base", choices=["kobuki", "create"], default="kobuki", help="which base to emulate (default kobuki)")
     e.add_argument("--natnet-version", default="4.1", choices=["3.0", "3.1", "4.0", "4.1"])
     e.add_argument("--seed", type=int, default=0)
-    e.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds (default: until interrupted)")
+    e.add_argument("--duration", type=_seconds, default=None, metavar="S", help="stop after S seconds (default: until interrupted)")
     e.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
 
     r = sub.add_parser("run", help="run one robot: its devices, the 1 kHz loop, failsafes, the trial log")
@@ -79,7 +101,7 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--robot", type=int, default=None, metavar="ID", help="check that the file is this robot's")
     r.add_argument("--log", type=Path, default=None, metavar="PATH", help="MCAP log file (default: logs/robot<ID>-<time>.mcap)")
     r.add_argument("--no-log", action="store_true", help="run without a log")
-    r.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds (default: until Ctrl-C)")
+    r.add_argument("--duration", type=_seconds, default=None, metavar="S", help="stop after S seconds (default: until Ctrl-C)")
     r.add_argument("--realtime", action="store_true", help="ask for SCHED_FIFO (warns when not permitted)")
     r.add_argument("--cpus", default=None, metavar="LIST", help="pin to these CPUs, e.g. 1 or 0,1")
     r.add_argument("--quiet", action="store_true", help="no live status line")
@@ -105,7 +127,7 @@ def _parser() -> argparse.ArgumentParser:
 
     sl = sub.add_parser("sil", help="rehearse a trial: the emulators and one qbot run process per robot, in real time")
     sl.add_argument("config", help="scenario YAML")
-    sl.add_argument("--duration", type=float, default=10.0, metavar="S")
+    sl.add_argument("--duration", type=_seconds, default=10.0, metavar="S", help="seconds of real time (default 10)")
     sl.add_argument("--out", type=Path, default=None, metavar="DIR", help="default: sil-<date>-<time>")
     sl.add_argument("--base", choices=["kobuki", "create"], default="kobuki")
     sl.add_argument("--seed", type=int, default=0)
@@ -135,7 +157,7 @@ def _parser() -> argparse.ArgumentParser:
     f = sub.add_parser("preflight", help="open every device of a robot config, report what answered")
     f.add_argument("robot_config", help="robot YAML, e.g. one written by `qbot emulate`")
     f.add_argument("--json", type=Path, default=None, metavar="PATH")
-    f.add_argument("--wait", type=float, default=2.0, metavar="S", help="how long to wait for live data per device")
+    f.add_argument("--wait", type=_seconds, default=2.0, metavar="S", help="how long to wait for live data per device")
     return p
 
 
@@ -197,6 +219,7 @@ def cmd_sim(args) -> int:
     seed0 = sc.sim.seed if args.seed is None else args.seed
     seeds = [seed0 + k for k in range(args.runs)]
     jobs = args.jobs or min(args.runs, os.cpu_count() or 1)
+    check_memory(sc, len(sc.robots), jobs, source=args.config)
     t0 = time.perf_counter()
     results = _simulate(sc, seeds, jobs, args.quiet, args.log)
     wall = time.perf_counter() - t0
@@ -370,7 +393,8 @@ def cmd_sil(args) -> int:
     from .report import report
     from .sil import crash_report, run_sil
 
-    load_scenario(args.config, args.overrides)  # one clean error before anything starts
+    sc = load_scenario(args.config, args.overrides)  # one clean error before anything starts
+    check_memory(sc, 1, len(sc.robots), source=args.config)  # one qbot run process per robot
     out = args.out or Path(f"sil-{time.strftime('%Y%m%d-%H%M%S')}")
     print(f"sil: {args.duration:g} s in real time, logs in {out / 'trial'}", flush=True)
     robots, trial = run_sil(args.config, out, args.duration, base=args.base, overrides=args.overrides,

@@ -236,9 +236,9 @@ class Scenario:
             return "leader.informed", f"names robots that are not in the team: {unknown}"
         if self.sim.record_every < self.sim.dt:
             return "sim.record_every", "must be >= sim.dt"
-        return None
         if self.sim.duration / self.sim.dt > MAX_STEPS:
             return "sim.duration", f"is {self.sim.duration / self.sim.dt:.3g} steps of sim.dt; at most {MAX_STEPS:g}"
+        return None
 
     # -- derived -----------------------------------------------------------------------
     def robot(self, robot_id: int) -> RobotSection:

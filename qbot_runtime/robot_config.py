@@ -27,7 +27,7 @@ from pathlib import Path
 
 import yaml
 
-from .config import Scenario, load_scenario
+from .config import Scenario, load_scenario, read_text
 from .errors import ConfigError
 from .schema import build, key
 
@@ -79,16 +79,13 @@ class RobotConfig:
 def load_robot_config(path: str | Path) -> RobotConfig:
     path = Path(path)
     source = str(path)
+    text = read_text(path)
     try:
-        data = yaml.safe_load(path.read_text())
-    except FileNotFoundError:
-        raise ConfigError("file not found", source=source) from None
+        data = yaml.safe_load(text)
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f" at line {mark.line + 1}" if mark else ""
         raise ConfigError(f"not valid YAML{where}", source=source) from None
-    except OSError as exc:
-        raise ConfigError(f"cannot read ({exc.strerror})", source=source) from None
     if not isinstance(data, dict):
         raise ConfigError("must be a YAML mapping of keys", source=source)
     rf: RobotFile = build(RobotFile, data, "", source)

@@ -49,6 +49,7 @@ from .clocks import MonotonicClock
 from .device_url import driver_class, open_device, parse_url
 from .errors import ConfigError, QbotError
 from .failsafe import LOST_CAUSES, Failsafe, Mode, Observation, Watchdog, command_for
+from .limits import check_memory
 from .loop import FixedRateLoop, StageTimer, pin_cpus, status_line, try_realtime
 from .mavlink_codec import MavlinkCodec, load_key
 from .pf_kernels import warm_up
@@ -193,6 +194,7 @@ class RobotRuntime:
     # -- opening -------------------------------------------------------------------------
     def open(self) -> "RobotRuntime":
         rc, sc = self.rc, self.sc
+        check_memory(sc, 1, source=str(rc.path))
         urls = check_device_urls(rc)
         sec = rc.file.security
         key = load_key(rc.resolve(sec.key_file)) if sec.key_file else None

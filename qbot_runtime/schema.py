@@ -13,6 +13,7 @@ Supported field types: ``bool``, ``int``, ``float``, ``str``, ``Literal[...]``, 
 from __future__ import annotations
 
 import dataclasses
+import re
 import types
 import typing
 from typing import Any, Callable, Iterator, Literal, get_args, get_origin, get_type_hints
@@ -20,6 +21,7 @@ from typing import Any, Callable, Iterator, Literal, get_args, get_origin, get_t
 from .errors import ConfigError
 
 _MISSING = dataclasses.MISSING
+_DECIMAL = re.compile(r"[-+]?(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?")
 
 
 def key(default: Any = _MISSING, doc: str = "", check: tuple[Callable[[Any], bool], str] | None = None):
@@ -106,6 +108,8 @@ def coerce(value: Any, tp: Any, path: str, source: str | None) -> Any:
     if dataclasses.is_dataclass(tp):
         return build(tp, value, path, source)
     if tp is float:
+        if isinstance(value, str) and _DECIMAL.fullmatch(value.strip()):
+            value = float(value)  # YAML 1.1 reads 1e-3 (no dot) as a string; YAML 1.2 and people mean a number
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             _fail(f"must be a number, got {value!r}", path, source)
         if value != value or value in (float("inf"), float("-inf")):

@@ -50,6 +50,7 @@ from pathlib import Path
 from typing import Any, Callable, Iterable, Iterator
 
 from .config import Scenario, load_scenario
+from .limits import check_memory
 from .errors import ConfigError
 from .metrics import RobotSummary, summarise
 from .schema import to_data
@@ -363,6 +364,10 @@ def run_sweep(config_path, grid: dict[str, list], runs: int, seed: int | None = 
     if jobs is not None and (isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1):
         raise ConfigError(f"must be an integer >= 1, got {jobs!r}", source="--jobs")
     combos, tasks = plan_sweep(config_path, grid, runs, seed, overrides)
+    if scheduler is None:  # the local pool: every combination's filters must fit here
+        workers = jobs or min(len(tasks), os.cpu_count() or 1)
+        for t in {t.label: t for t in tasks}.values():
+            check_memory(t.scenario, len(t.scenario.robots), workers, source=str(config_path))
     done: dict[tuple[str, int], dict] = {}
     sink = None
     if out_dir is not None:

@@ -47,8 +47,8 @@ def test_check_gains_states_theorem_1_honestly(capsys):
 @pytest.mark.parametrize("args,needle", [
     (["sim", "no/such.yaml"], "no/such.yaml: file not found"),
     (["sim", CASE1, "--set", "particle_filter.partikles=3"], "unknown key 'partikles'"),
-    (["sim", CASE1, "--set", "particle_filter.particles=0"], "particle_filter.particles: must be > 0"),
-    (["sim", CASE1, "--set", "particle_filter.particles=-5"], "particle_filter.particles: must be > 0"),
+    (["sim", CASE1, "--set", "particle_filter.particles=0"], "particle_filter.particles: must be in 1..100000000"),
+    (["sim", CASE1, "--set", "particle_filter.particles=-5"], "particle_filter.particles: must be in 1..100000000"),
     (["sim", CASE1, "--set", "source=[31, 2]"], "source: [31.0, 2.0] lies outside the arena"),
 ])
 def test_bad_input_one_message_nonzero_exit(args, needle, capsys):

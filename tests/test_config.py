@@ -40,7 +40,7 @@ robots:
 
 
 @pytest.mark.parametrize("extra,key,reason", [
-    ("particle_filter: {particles: 0}\n", "particle_filter.particles", "must be > 0"),
+    ("particle_filter: {particles: 0}\n", "particle_filter.particles", "must be in 1..100000000"),
     ("particle_filter: {particles: ten}\n", "particle_filter.particles", "must be an integer"),
     ("trigger: {gamma: 0.1, colour: red}\n", "trigger.colour", "unknown key"),
     ("field: {log_base: '2'}\n", "field.log_base", "must be one of"),
