@@ -253,6 +253,14 @@ class IdConflict:
         return {**asdict(self), "sources": dict(self.sources)}
 
 
+def signing_time(frame: bytes) -> float | None:
+    """The signing timestamp of a signed MAVLink 2 frame as Unix seconds; None when the frame
+    is not a signed MAVLink 2 frame (nothing is verified: read it after :meth:`decode`)."""
+    if len(frame) < _HEADER_LEN + _CRC_LEN + _SIG_LEN or frame[0] != _STX or not frame[2] & _IFLAG_SIGNED:
+        return None
+    return SIGNING_EPOCH + int.from_bytes(frame[-12:-6], "little") / 1e5
+
+
 # -- key file ----------------------------------------------------------------------------------
 def load_key(path) -> bytes:
     """Read a 32-byte MAVLink signing key.

@@ -28,15 +28,10 @@ from qbot_runtime.runtime import RobotRuntime
 from sim_backend.world import SIM_SIGNING_START, World
 
 from .conftest import CONFIG, short_case1
+from .test_udp_radio import free_port
 
 KEY = hashlib.sha256(b"flood test key").digest()
 WRONG = hashlib.sha256(b"the attacker's key").digest()
-
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class ListRadio(Radio):
