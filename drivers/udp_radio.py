@@ -335,6 +335,7 @@ class UdpRadio(Radio):
         out = []
         t = None
         rx, cmsg, peers, sources = self._rx, self._cmsg, self._peers, self._sources
+        metas: dict = {}  # one RadioMeta per source a poll (frozen, so shared): a flood makes few
         drops = None
         for _ in range(reads):
             try:
@@ -359,14 +360,17 @@ class UdpRadio(Radio):
             if len(data) > self._max_payload:
                 self._count("oversize")
                 continue
-            if t is None:
-                t = float(self._now())
-            source = sources.get(src)
-            if source is None:
-                if len(sources) > 1024:  # spoofed sources must not grow this without bound
-                    sources.clear()
-                source = sources[src] = f"{src[0]}:{src[1]}"
-            out.append((data, RadioMeta(t, source)))
+            meta = metas.get(src)
+            if meta is None:
+                if t is None:
+                    t = float(self._now())
+                source = sources.get(src)
+                if source is None:
+                    if len(sources) > 1024:  # spoofed sources must not grow this without bound
+                        sources.clear()
+                    source = sources[src] = f"{src[0]}:{src[1]}"
+                meta = metas[src] = RadioMeta(t, source)
+            out.append((data, meta))
         self.counters.received += len(out)
         if drops is not None:
             self._note_drops(drops)
