@@ -354,6 +354,9 @@ def format_faults(faults: dict) -> list[str]:
         parts = [f"{n} {name.replace('_', ' ')}" for name, n in counts.items() if n]
         last = mine[-1]
         lines.append(f"{kind}: {', '.join(parts) or mine[-1]['event']}; last: {last['event']}: {last['detail']}")
+    for rid, c in sorted(faults.get("id_conflicts", {}).items()):
+        lines.append(f"radio: identity conflict: robot id {rid} heard from {', '.join(c['sources'])}; "
+                     f"{c['dropped']} frame(s) refused, accepted only from {c['bound'] or 'nobody'}")
     if faults["invalid_readings"]:
         lines.append(f"sensor: {faults['invalid_readings']} reading(s) outside the plausible range dropped")
     if faults["log_error"] is not None:

@@ -21,6 +21,7 @@ open port (``lambda: open_device(kind, url, ...)``).
 
 from __future__ import annotations
 
+import inspect
 import threading
 from typing import Callable
 
@@ -163,8 +164,16 @@ class ReopeningRadio(Reopening, Radio):
     def send(self, payload: bytes) -> None:
         self._call("send", None, payload)
 
-    def poll(self) -> list[tuple[bytes, RadioMeta]]:
-        return self._call("poll", [])
+    def poll(self, limit: int | None = None) -> list[tuple[bytes, RadioMeta]]:
+        """The device's frames; ``limit`` is passed on to a radio whose poll takes one, so a
+        flood stays queued in (and is dropped and counted by) the driver."""
+        dev = self._dev
+        cached = getattr(self, "_limit_cache", None)
+        if cached is None or cached[0] is not dev:  # once per (re)opened device: inspect is slow
+            cached = self._limit_cache = (dev, _takes_limit(dev))
+        if limit is None or not cached[1]:
+            return self._call("poll", [])
+        return self._call("poll", [], limit)
 
     @property
     def max_payload(self) -> int:
@@ -173,6 +182,13 @@ class ReopeningRadio(Reopening, Radio):
     @property
     def counters(self):
         return self._dev.counters
+
+
+def _takes_limit(radio) -> bool:
+    try:
+        return "limit" in inspect.signature(radio.poll).parameters
+    except (TypeError, ValueError):
+        return False
 
 
 class ReopeningBase(Reopening, MotorBase):

@@ -190,6 +190,7 @@ class RobotRuntime:
         self.log_error_detected_after: float | None = None  #: s from the failed write to the loop seeing it
         self._created_log = False
         self._guard_stops_seen = 0
+        self._conflicts_logged: dict[int, tuple[int, float]] = {}
 
     # -- opening -------------------------------------------------------------------------
     def open(self) -> "RobotRuntime":
@@ -254,7 +255,10 @@ class RobotRuntime:
 
     def _build(self, key) -> None:
         rc, sc, sec = self.rc, self.sc, self.rc.file.security
-        self.codec = MavlinkCodec(self.id, key=key, link_id=sec.link_id, allow_unsigned=sec.allow_unsigned)
+        # freshness: synchronised clocks within security.max_age, no stream older than this
+        # robot's start, only the team's ids (see qbot_runtime.mavlink_codec)
+        self.codec = MavlinkCodec(self.id, key=key, link_id=sec.link_id, allow_unsigned=sec.allow_unsigned,
+                                  max_age_s=sec.max_age, team=[r.id for r in sc.robots])
         self.core = RobotCore(sc, self.id, np.random.default_rng(self.seed_seq))
         self.timer = StageTimer(("sensing", "estimation", "trigger", "control", "io"))
         self.core.timer = self.timer
@@ -293,6 +297,25 @@ class RobotRuntime:
             self._warn(f"the trial log cannot be written ({self.log_error}): failsafe.log_error = "
                        f"{self.sc.failsafe.log_error}")
         return {"lost": lost, "base_age": base_age, "log_ok": self.log_error is None}
+
+    def _check_conflicts(self, t: float) -> None:
+        """A robot id heard from a second source (or our own id heard): log it once per id
+        and again whenever more of its frames were refused, at most once a second."""
+        conflicts = self.node.conflicts
+        if not conflicts:
+            return
+        for rid, rec in conflicts.items():
+            seen = self._conflicts_logged.get(rid)
+            if seen is not None and (rec.dropped == seen[0] or t - seen[1] < 1.0):
+                continue
+            self._conflicts_logged[rid] = (rec.dropped, t)
+            if seen is None:
+                own = " (this robot's own id)" if rid == self.id else ""
+                self._warn(f"identity conflict: robot id {rid}{own} heard from {', '.join(rec.sources) or 'a second source'}; "
+                           f"frames accepted only from {rec.bound or 'nobody'}")
+            if self.log is not None:
+                self.log.write("/failsafe", t, {"t": t, "event": "id_conflict", "device": "radio", "robot": rid,
+                                                "bound": rec.bound, "sources": dict(rec.sources), "dropped": rec.dropped})
 
     def _drain_events(self) -> None:
         base = self.devices["base"]
@@ -344,6 +367,7 @@ class RobotRuntime:
             self.restart.clear()
         devices = self._device_state(t)
         self._drain_events()  # a device lost while sensing is logged before the transition it causes
+        self._check_conflicts(t)
         dec, command = self.supervisor.decide(inp, out, restart, devices)
         # the step fired only if the last mode was RUN; a lost radio takes no packet
         tx = self.node.act(out, command, hold=dec.mode is Mode.HOLD)
@@ -364,6 +388,9 @@ class RobotRuntime:
 
     def _flags(self) -> str | None:
         flags = [f"{k} lost" for k in KINDS if self.devices[k].lost]
+        conflict = self.node.conflict_flags()
+        if conflict:
+            flags.append(conflict)
         if self.log_error is not None:
             flags.append("LOG FAILED")
         if self.invalid_readings:
@@ -451,6 +478,8 @@ class RobotRuntime:
                     {"t": tr.t, "from": tr.from_mode.name, "to": tr.to_mode.name, "cause": str(tr.cause)}
                     for tr in fs.transitions[-50:]],
                 "device_events": self.events[-50:], "invalid_readings": self.invalid_readings,
+                "id_conflicts": {} if not hasattr(self, "node") else
+                {str(k): v.as_dict() for k, v in self.node.conflicts.items()},
                 "log_error": self.log_error, "log_error_t": self.log_error_t,
                 "log_error_detected_after": self.log_error_detected_after}
 

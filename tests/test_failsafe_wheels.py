@@ -1,7 +1,7 @@
 """Every STOP of the failsafe table, measured on the emulated body's wheels, not in the mode log.
 
 One ``qbot run`` process (robot 1 of the experiment scenario, stretched over a 20 m arena
-so it keeps driving at about 0.6 m/s) runs against ``qbot emulate``'s devices. The
+so it keeps driving at about 0.5 m/s) runs against ``qbot emulate``'s devices. The
 emulated Kobuki's wheels obey 50 ms late (a motor controller's lag) and brake hard, so what
 the body rolls after a STOP is what the software let it roll. One fault after another is
 injected into the emulators (the mocap stream loses the body, its tracking flag drops, it
@@ -32,7 +32,7 @@ from sim_backend.emulate import Emulation
 
 CONFIG = Path(__file__).resolve().parents[1] / "config"
 OVERRIDES = ["sim.dt=0.002", "particle_filter.particles=1000", "arena.x_max=20", "arena.y_max=20",
-             "source=[18,18]", "leader.v_max=0.6"]
+             "source=[18,18]", "leader.v_max=0.5", "robot_model.v_max=0.5"]
 
 
 def lab(tmp_path):

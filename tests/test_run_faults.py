@@ -21,6 +21,7 @@ from pathlib import Path
 import yaml
 
 from qbot_runtime.log_reader import open_log
+from qbot_runtime.replay import replay
 from sim_backend.emulate import Emulation
 
 from .test_failsafe_wheels import CONFIG, OVERRIDES, finish, speed, stopped_for, wait, zero_since
@@ -101,6 +102,9 @@ def test_lost_devices_are_reopened_while_the_robot_holds_or_stops(tmp_path):
     # the robot reported it in plain words at the end
     assert "sensor: 1 lost, 1 reopened" in out and "base: 1 lost, 1 reopened" in out
     assert "reading(s) outside the plausible range dropped" in out
+    # the log holds what the failsafe judged: a replay takes the same decisions, tick by tick
+    res = replay(log)
+    assert res.identical and res.compared > 1000, res.as_dict()
 
 
 def _untouched(emu) -> bool:
@@ -156,3 +160,51 @@ def test_a_log_that_fills_up_mid_run_is_a_failsafe_event(tmp_path):
     assert log.stat().st_size <= 400_000
     info = open_log(log)
     assert "/tick" in info.channels  # what was written before the disk filled is readable
+
+
+def test_two_senders_with_one_id_are_loud_and_a_replay_is_refused(tmp_path):
+    """Robot 1 runs; on its air two radios both send as robot 2 (signed with the team key),
+    then a capture of robot 3 recorded before robot 1 started is replayed."""
+    from qbot_runtime.device_url import open_device
+    from qbot_runtime.mavlink_codec import MavlinkCodec, load_key
+    from qbot_runtime.packets import StateMessage
+    from sim_backend.xbee_emulator import XBeeModuleEmulator
+
+    log = tmp_path / "r1.mcap"
+    with lab(tmp_path) as emu:
+        key = load_key(emu.robot_files[1].parent / "team.key")
+        # a capture of robot 3, made now, before robot 1 starts
+        capture = [MavlinkCodec(3, key=key).encode(StateMessage(3, k * 0.05, (1.0, 1.5), (0.0, 0.0), (3.0, 3.0), k, k))
+                   for k in range(40)]
+        time.sleep(1.2)  # older than security.max_age (1 s) by the time it is replayed
+        extra = [XBeeModuleEmulator(emu.air, (lambda: (1.2, 1.0)), address64=0x0013A200400000A0 + i,
+                                    baud=115200, api_mode=2, node_id=f"twin{i}").start() for i in range(2)]
+        radios = [open_device("radio", f"xbee://{m.port}?baud=115200&mode=api2") for m in extra]
+        proc = run(emu.robot_files[1], log)
+        try:
+            wait(lambda: speed(emu) > 0.3, 30, "driving", proc)
+            codecs = [MavlinkCodec(2, key=key, link_id=i) for i in range(2)]
+            for k in range(60):  # two robots configured as robot 2, 20 Hz each
+                for i, (radio, codec) in enumerate(zip(radios, codecs)):
+                    pos = (1.2 + 0.7 * i, 1.0)
+                    radio.send(codec.encode(StateMessage(2, k * 0.05, pos, (0.0, 0.0), (3.0, 3.0), k, k)))
+                time.sleep(0.05)
+            for frame in capture:  # the replay
+                radios[0].send(frame)
+                time.sleep(0.01)
+            time.sleep(0.5)
+        finally:
+            out = finish(proc) if proc.poll() is None else ""
+            for r in radios:
+                r.close()
+            for m in extra:
+                m.close()
+    recs = records(log)
+    conflict = [r for r in recs if r.get("event") == "id_conflict"]
+    assert conflict and conflict[0]["robot"] == 2 and len(conflict[0]["sources"]) >= 1
+    assert "identity conflict: robot id 2" in out
+    heard = [m["decoded"] for _, _, m in open_log(log).messages(["/radio/rx"])]
+    senders = {m["sender"] for m in heard}
+    assert 3 not in senders  # the replayed capture never became a neighbour
+    xs = {round(m["x"], 3) for m in heard if m["sender"] == 2}
+    assert len(xs) == 1  # only the first source of id 2 was taken: no robot jumping 0.7 m
