@@ -24,6 +24,7 @@ Rules (checked every tick, first matching row wins)
 condition                                               mode    cause
 ======================================================  ======  =====================
 ``finite`` false, or NaN/inf in a position or an age    STOP    ``non_finite``
+the previous tick was ``watchdog_timeout`` (0.2 s) ago   STOP    ``loop_stall``
 position outside the arena grown by geofence_margin     STOP    ``geofence``
 no valid pose for ``mocap_timeout`` (0.5 s)             STOP    ``mocap_timeout``
 the base's link failed (reopening)                      STOP    ``base_lost``
@@ -38,6 +39,10 @@ no signal sample for ``signal_timeout`` (1 s)           HOLD    ``signal_timeout
 the radio failed (reopening)                            HOLD    ``radio_lost``
 none of the above                                       RUN     (none)
 ======================================================  ======  =====================
+
+``loop_stall``: the process was frozen or starved for as long as the guard process and the
+watchdog take to stop the wheels; it does not drive off again by itself, the operator
+restarts it. It holds on the one tick that saw the gap, so a restart is not refused for it.
 
 ``log_error`` is a STOP cause with ``log_error: stop`` and no cause at all with
 ``log_error: run`` (the robot runs on unlogged; the status line and exit status still say
@@ -106,6 +111,7 @@ class Cause(str, enum.Enum):
     """Why a mode was entered (the string value is what logs and status lines show)."""
 
     NON_FINITE = "non_finite"
+    LOOP_STALL = "loop_stall"
     GEOFENCE = "geofence"
     MOCAP_TIMEOUT = "mocap_timeout"
     BASE_LOST = "base_lost"
@@ -126,8 +132,8 @@ class Cause(str, enum.Enum):
         return self.value
 
 
-STOP_CAUSES = frozenset({Cause.NON_FINITE, Cause.GEOFENCE, Cause.MOCAP_TIMEOUT, Cause.BASE_LOST,
-                         Cause.BASE_TIMEOUT})
+STOP_CAUSES = frozenset({Cause.NON_FINITE, Cause.LOOP_STALL, Cause.GEOFENCE, Cause.MOCAP_TIMEOUT,
+                         Cause.BASE_LOST, Cause.BASE_TIMEOUT})
 HOLD_CAUSES = frozenset({Cause.MOCAP_LOST, Cause.MOCAP_STALE, Cause.TRACKING_INVALID, Cause.NO_POSE,
                          Cause.SENSOR_LOST, Cause.SIGNAL_TIMEOUT, Cause.RADIO_LOST})
 #: the device kinds of Observation.lost and the cause each one's loss raises
@@ -198,6 +204,8 @@ class Observation:
         are being reopened.
     log_ok
         False once the trial log could not be written.
+    tick_gap
+        seconds since the previous tick (None on the first).
     """
 
     t: float
@@ -211,6 +219,7 @@ class Observation:
     base_feedback_age: float | None = None
     lost: frozenset = frozenset()
     log_ok: bool = True
+    tick_gap: float | None = None
 
 
 @dataclass(frozen=True)
@@ -337,6 +346,8 @@ class Failsafe:
         position_ok = obs.position is not None and all_finite(obs.position)
         if not obs.finite or not all_finite(numbers) or (obs.position is not None and not position_ok):
             causes.append(Cause.NON_FINITE)
+        if obs.tick_gap is not None and not obs.tick_gap < cfg.watchdog_timeout:
+            causes.append(Cause.LOOP_STALL)
 
         if position_ok and obs.arena is not None:
             x, y = obs.position

@@ -75,6 +75,7 @@ class Supervisor:
         self.arena = (a.x_min, a.x_max, a.y_min, a.y_max)
         self.last_valid = True
         self.last_reading_t: float | None = None
+        self.last_t: float | None = None  #: the previous tick's time: a long gap is a stall
 
     def decide(self, inp: TickInput, out: TickOutput, restart: bool = False, devices: dict | None = None):
         """Returns (decision, command): command None means stop the base.
@@ -95,11 +96,13 @@ class Supervisor:
             values += (inp.pose.x, inp.pose.y, inp.pose.yaw)
         finite = not out.non_finite and all(math.isfinite(v) for v in values)
         dev = devices or {}
+        gap = None if self.last_t is None else t - self.last_t
+        self.last_t = t
         obs = Observation(t, pose_age, signal_age, pose_valid=self.last_valid,
                           position=out.hand if out.has_state else None, arena=self.arena,
                           finite=finite, restart_requested=restart,
                           base_feedback_age=dev.get("base_age"), lost=frozenset(dev.get("lost", ())),
-                          log_ok=dev.get("log_ok", True))
+                          log_ok=dev.get("log_ok", True), tick_gap=gap)
         dec = self.failsafe.step(obs)
         if dec.mode is Mode.RUN and out.has_state:
             tau = out.tau

@@ -538,3 +538,30 @@ def test_watchdog_close_from_on_stall_and_arguments():
     with pytest.raises(ValueError):
         Watchdog(0.0, lambda: None)
     assert Watchdog.from_config(FailsafeConfig(), lambda: None).timeout == 0.2
+
+
+def test_a_gap_between_ticks_is_a_stall_stop_that_a_restart_clears():
+    fs = Failsafe(FailsafeConfig(watchdog_timeout=0.2))
+    assert fs.step(obs(1.0, tick_gap=0.001)).mode is Mode.RUN
+    assert fs.step(obs(1.1, tick_gap=0.199)).mode is Mode.RUN  # a late tick, not a stall
+    d = fs.step(obs(1.4, tick_gap=0.3))  # the process was frozen for 0.3 s
+    assert (d.mode, d.cause) == (Mode.STOP, Cause.LOOP_STALL)
+    assert fs.step(obs(1.401, tick_gap=0.001)).mode is Mode.STOP  # absorbing
+    d = fs.step(obs(1.402, tick_gap=0.001, restart_requested=True))
+    assert (d.mode, d.cause) == (Mode.RUN, None) and d.transition.cause is Cause.RESTART
+    assert fs.step(obs(2.0, tick_gap=math.nan)).mode is Mode.STOP  # NaN counts as a stall
+
+
+def test_lost_devices_base_silence_and_log_errors_by_the_table():
+    cfg = FailsafeConfig()
+    for lost, mode, cause in (({"sensor"}, Mode.HOLD, Cause.SENSOR_LOST), ({"radio"}, Mode.HOLD, Cause.RADIO_LOST),
+                              ({"mocap"}, Mode.HOLD, Cause.MOCAP_LOST), ({"base"}, Mode.STOP, Cause.BASE_LOST)):
+        d = Failsafe(cfg).step(obs(1.0, lost=frozenset(lost)))
+        assert (d.mode, d.cause) == (mode, cause)
+    assert Failsafe(cfg).step(obs(1.0, base_feedback_age=0.49)).mode is Mode.RUN
+    d = Failsafe(cfg).step(obs(1.0, base_feedback_age=0.5))
+    assert (d.mode, d.cause) == (Mode.STOP, Cause.BASE_TIMEOUT)
+    assert Failsafe(cfg).step(obs(1.0, base_feedback_age=None)).mode is Mode.RUN  # never reported: not judged
+    for policy, mode in (("hold", Mode.HOLD), ("stop", Mode.STOP), ("run", Mode.RUN)):
+        d = Failsafe(FailsafeConfig(log_error=policy)).step(obs(1.0, log_ok=False))
+        assert d.mode is mode and (d.cause is Cause.LOG_ERROR or policy == "run")

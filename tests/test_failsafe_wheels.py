@@ -11,8 +11,8 @@ a STOP whose set-points are zero on the wheels from 0.1 s on, held, with the bod
 under 5 cm. The operator's restart (SIGUSR1) then drives again.
 
 The guard process is tested the same way: SIGSTOP and SIGKILL of ``qbot run`` leave the
-wheels commanded zero within 0.25 s (a process thawed after a second finds its newest pose
-a second old and stays in STOP until the operator's restart).
+wheels commanded zero within 0.25 s (a process thawed after a second sees the gap in its
+ticks, and stays in STOP, cause ``loop_stall``, until the operator's restart).
 """
 
 from __future__ import annotations
@@ -154,7 +154,7 @@ def test_sigstop_of_the_run_process_is_caught_by_the_guard(tmp_path):
             frozen = [c for c in emu.world.commands(1) if t_freeze + 0.25 < c[0] < t_thaw]
             assert len(frozen) > 30 and all(c[1:] == (0.0, 0.0) for c in frozen)
             assert emu.world.travel(1, t_freeze + 0.3, t_thaw) < 0.05
-            # thawed, its newest pose is a second old: STOP (mocap_timeout), still zero
+            # thawed, the loop sees a second between two ticks: STOP (loop_stall), still zero
             time.sleep(1.0)
             assert zero_since(emu, t_freeze + 0.25)
             proc.send_signal(signal.SIGUSR1)  # the operator's restart
@@ -165,7 +165,7 @@ def test_sigstop_of_the_run_process_is_caught_by_the_guard(tmp_path):
     records = [m for _, _, m in open_log(log).messages(["/failsafe", "/watchdog"])]
     guard = [m for m in records if m.get("event") == "guard_stop"]
     assert guard and "no set-point" in guard[0]["detail"]
-    assert [(m["to"], m["cause"]) for m in records if "to" in m] == [("STOP", "mocap_timeout"), ("RUN", "restart")]
+    assert [(m["to"], m["cause"]) for m in records if "to" in m] == [("STOP", "loop_stall"), ("RUN", "restart")]
 
 
 def test_sigkill_of_the_run_process_leaves_the_wheels_stopped(tmp_path):
