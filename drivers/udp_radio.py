@@ -80,7 +80,6 @@ from qbot_runtime.errors import DeviceInitError, DeviceIOError, PacketError
 from qbot_runtime.ports import Clock, Radio, RadioCounters, RadioMeta
 
 _UDP_MAX = 65507
-_RECV_BUF = 65536
 _OPTIONS_MC = {"ttl", "iface", "max_payload", "rcvbuf", "max_batch"}
 _OPTIONS_UC = {"peers", "max_payload", "rcvbuf", "max_batch"}
 _RECENT = 64
@@ -335,16 +334,17 @@ class UdpRadio(Radio):
         out = []
         t = None
         rx, cmsg, peers, sources = self._rx, self._cmsg, self._peers, self._sources
+        size = self._max_payload + 1  # a longer datagram comes out cut to this: oversize
         metas: dict = {}  # one RadioMeta per source a poll (frozen, so shared): a flood makes few
         drops = None
         for _ in range(reads):
             try:
                 if cmsg:
-                    data, anc, _flags, src = rx.recvmsg(_RECV_BUF, cmsg)
+                    data, anc, _flags, src = rx.recvmsg(size, cmsg)
                     if anc:
                         drops = anc
                 else:
-                    data, src = rx.recvfrom(_RECV_BUF)
+                    data, src = rx.recvfrom(size)
             except (BlockingIOError, InterruptedError):
                 break
             except OSError as exc:  # e.g. ECONNREFUSED reported after a unicast send

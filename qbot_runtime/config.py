@@ -163,15 +163,16 @@ class RadioSection:
     loss: float = key(0.0, "probability that a packet is lost (simulated channel)", (probability, "must be in [0, 1]"))
     latency: float = key(0.0, "delivery delay of a packet, s (simulated channel)", (non_negative, "must be >= 0"))
     neighbour_timeout: float = key(0.0, "a neighbour not heard for this long leaves the graph, s (0 = never)", (non_negative, "must be >= 0"))
-    rx_budget: int | None = key(None, "radio frames read and decoded per tick at most (a flood beyond it is left to the radio, which drops it, counted); null = 2 x (team size - 1) + 4", (lambda v: v >= 1, "must be >= 1"))
+    rx_budget: int | None = key(None, "radio frames read and decoded per tick at most (a flood beyond it is left to the radio, which drops it, counted); null = team size + 1", (lambda v: v >= 1, "must be >= 1"))
 
     def frame_budget(self, team_size: int) -> int:
-        """Frames a robot reads and decodes per tick: ``rx_budget``, or by default two per
-        other robot (each sends at most one a tick; what a late tick left queued is read in
-        the next ones) plus 4. Under a flood each frame read costs the loop 3-10 us."""
+        """Frames a robot reads and decodes per tick: ``rx_budget``, or by default one per
+        other robot (each sends at most one a tick) plus 2, so that what a late tick left
+        queued is read in the next ones. Under a flood each frame read costs the loop
+        3-10 us."""
         if self.rx_budget is not None:
             return self.rx_budget
-        return 2 * max(0, int(team_size) - 1) + 4
+        return max(0, int(team_size) - 1) + 2
 
 
 @dataclass(frozen=True)

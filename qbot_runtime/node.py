@@ -6,7 +6,7 @@ decodes the packets (malformed ones are dropped and counted), runs one
 :meth:`RobotCore.step`, commands the base and hands the packet to the radio without waiting.
 
 Radio budget: :meth:`RobotNode.sense` reads and decodes at most :attr:`RobotNode.rx_budget`
-frames a tick (the scenario's ``radio.rx_budget``, by default 2 per other robot plus 4), so
+frames a tick (the scenario's ``radio.rx_budget``, by default one per other robot plus 2), so
 a flood on the radio costs the loop a bounded time. A radio whose ``poll`` takes a ``limit``
 (the UDP and XBee drivers) leaves the rest queued, where its own bounds drop and count them;
 from any other radio the frames beyond the budget are dropped here (the newest are kept) and

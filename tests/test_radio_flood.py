@@ -55,7 +55,7 @@ class ListRadio(Radio):
 
 
 def _node(radio, codec_wall):
-    """Robot 1 of a short case 1 (3 robots, so the default budget is 2 x 2 + 4 = 8) behind
+    """Robot 1 of a short case 1 (3 robots, so the default budget is 2 + 2 = 4) behind
     its simulated mocap, sensor and base, on ``radio``."""
     w = World(short_case1(), 1)
     n = w.nodes[0]
@@ -72,7 +72,7 @@ def test_the_node_reads_at_most_its_budget_and_leaves_the_rest_to_the_radio():
     peer.bind(("127.0.0.1", peer_port))
     try:
         node = _node(radio, lambda: SIM_SIGNING_START + 1.0)
-        assert node.rx_budget == 8
+        assert node.rx_budget == 4
         forger = MavlinkCodec(3, key=WRONG, clock=lambda: SIM_SIGNING_START + 1.0)
         real = MavlinkCodec(2, key=KEY, clock=lambda: SIM_SIGNING_START + 1.0)
         frames = [forger.encode(StateMessage(3, 0.0, (9.0, 9.0), (0, 0), (0, 0), i, i)) for i in range(30)]
@@ -81,12 +81,12 @@ def test_the_node_reads_at_most_its_budget_and_leaves_the_rest_to_the_radio():
             peer.sendto(f, radio.address)
         time.sleep(0.05)
         inp = node.sense(0.0)
-        assert radio.counters.received == 8 and node.codec.counters.bad_signature == 8 and not inp.messages
+        assert radio.counters.received == 4 and node.codec.counters.bad_signature == 4 and not inp.messages
         ticks = 1
-        while not inp.messages and ticks < 10:
+        while not inp.messages and ticks < 20:
             inp = node.sense(ticks * 0.001)
             ticks += 1
-        assert ticks == 4  # 31 frames at 8 a tick: the real one comes out in the fourth
+        assert ticks == 8  # 31 frames at 4 a tick: the real one comes out in the eighth
         assert [m.sender for m in inp.messages] == [2] and inp.messages[0].position == (4.0, 3.0)
         assert node.codec.counters.bad_signature == 30 and node.rx_over_budget == 0
     finally:
@@ -103,7 +103,7 @@ def test_from_a_radio_without_a_limit_the_frames_beyond_the_budget_are_dropped_a
     radio.queue = junk + [(real.encode(StateMessage(2, 0.0, (4.0, 3.0), (0, 0), (15.0, 15.0), 1, 1)),
                            RadioMeta(0.0, "robot2"))]
     inp = node.sense(0.0)
-    assert node.rx_over_budget == 21 - 8 and node.bad_packets == 7  # the newest 8 were decoded
+    assert node.rx_over_budget == 21 - 4 and node.bad_packets == 3  # the newest 4 were decoded
     assert [m.sender for m in inp.messages] == [2]
 
 
@@ -205,6 +205,6 @@ def test_the_runtime_keeps_running_under_a_flood_and_accepts_none_of_it(emulatio
     assert all(m.position == pytest.approx(r2.position, abs=1e-6) for m in accepted)  # robot 2's real state
     # a bounded amount of work a tick, and every datagram beyond it dropped and counted
     decoded = c.accepted + c.dropped
-    assert node.rx_budget == 2 * (3 - 1) + 4 and decoded <= st.ticks * node.rx_budget
+    assert node.rx_budget == (3 - 1) + 2 and decoded <= st.ticks * node.rx_budget
     # (the flood ended half a second before the loop, so the kernel's count came with the last frames)
     assert kernel_drops + node.rx_over_budget + decoded >= 0.95 * sent["sent"]
