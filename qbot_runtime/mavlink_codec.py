@@ -171,7 +171,7 @@ class ReplayedPacket(PacketError):
 
 
 class _FromSender(PacketError):
-    """A correctly signed frame refused for who sent it; says which id and link source."""
+    """A frame refused for who sent it or when; says which robot id and link-layer source."""
 
     def __init__(self, message: str = "", sender: int | None = None, source: str = ""):
         super().__init__(message)
@@ -196,8 +196,8 @@ class UnknownSender(_FromSender):
 
 
 class OwnIdPacket(_FromSender):
-    """A frame bearing the receiver's own system id, correctly signed: another robot with the
-    same id, or this robot's own frames sent back to it. Recorded as a conflict."""
+    """A frame bearing the receiver's own system id, correctly signed (with a key): another
+    robot with the same id, or this robot's own frames sent back to it. Recorded as a conflict."""
 
     reason = "own_id"
 
