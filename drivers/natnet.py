@@ -238,10 +238,14 @@ class NatNetMocap(Mocap):
     @classmethod
     def from_url(cls, url: DeviceURL, clock=None) -> NatNetMocap:
         """Open the device named by a parsed ``natnet://`` URL (options in the module docstring)."""
-        unknown = sorted(set(url.options) - _OPTIONS)
-        if unknown:
-            raise DeviceInitError(f"{url.text}: unknown option(s) {', '.join(unknown)} "
-                                  f"(known: {', '.join(sorted(_OPTIONS))})")
+        opts = cls.check_url(url)
+        return cls(url.host, opts.pop("rigid_body"), clock=clock, url=url.text, **opts)
+
+    @classmethod
+    def check_url(cls, url: DeviceURL) -> dict:
+        """The URL's options, validated (DeviceInitError) before anything opens: ports in
+        1..65535, ``timeout`` a finite number of seconds up to 60."""
+        url.check_options(_OPTIONS)
         if not url.host:
             raise DeviceInitError(f"{url.text}: no server address (natnet://SERVER?...)")
         body = url.option("rigid_body")
@@ -250,11 +254,11 @@ class NatNetMocap(Mocap):
         multicast = url.option("multicast")
         if multicast is not None and multicast.strip().lower() in ("", "none"):
             multicast = None
-        return cls(url.host, body, up=url.option("up", "y").lower(), multicast=multicast,
-                   command_port=url.option("command_port", nn.DEFAULT_COMMAND_PORT, int),
-                   data_port=url.option("data_port", nn.DEFAULT_DATA_PORT, int),
-                   local=url.option("local", "0.0.0.0"), version=url.option("version"),
-                   timeout=url.option("timeout", 2.0, float), clock=clock, url=url.text)
+        return {"rigid_body": body, "up": url.option("up", "y").lower(), "multicast": multicast,
+                "command_port": int(url.number("command_port", nn.DEFAULT_COMMAND_PORT, 1, 65535, int, lo_open=False)),
+                "data_port": int(url.number("data_port", nn.DEFAULT_DATA_PORT, 1, 65535, int, lo_open=False)),
+                "local": url.option("local", "0.0.0.0"), "version": url.option("version"),
+                "timeout": url.number("timeout", 2.0, 0.0, 60.0)}
 
     # ------------------------------------------------------------------ opening
 

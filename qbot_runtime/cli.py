@@ -63,6 +63,16 @@ def _seconds(text: str) -> float:
     return v
 
 
+def _seconds_or_zero(text: str) -> float:
+    """Like :func:`_seconds`, and 0 for "off"."""
+    try:
+        if float(text) == 0.0:
+            return 0.0
+    except ValueError:
+        pass
+    return _seconds(text)
+
+
 def _parser() -> argparse.ArgumentParser:
     p = _Parser(prog="qbot", description="Multi-robot signal source localisation runtime (Pan et al. 2018).")
     p.add_argument("--version", action="version", version=f"qbot-runtime {__version__}")
@@ -158,6 +168,9 @@ def _parser() -> argparse.ArgumentParser:
     f.add_argument("robot_config", help="robot YAML, e.g. one written by `qbot emulate`")
     f.add_argument("--json", type=Path, default=None, metavar="PATH")
     f.add_argument("--wait", type=_seconds, default=2.0, metavar="S", help="how long to wait for live data per device")
+    f.add_argument("--listen", type=_seconds_or_zero, default=None, metavar="S",
+                   help="listen on the radio at least S s for other robots: one id from two sources, this robot's "
+                        "own id, a clock beyond security.max_age fail the check (default: as long as --wait; 0: off)")
     return p
 
 
@@ -433,7 +446,7 @@ def cmd_preflight(args) -> int:
     from .robot_config import load_robot_config
 
     rc = load_robot_config(args.robot_config)
-    reports = run_preflight(rc, wait_s=args.wait)
+    reports = run_preflight(rc, wait_s=args.wait, listen_s=args.listen)
     print(format_reports(rc, reports))
     if args.json is not None:
         doc = {"robot": rc.robot_id, "ok": all(r.ok for r in reports),

@@ -128,3 +128,15 @@ def open_device(kind: str, url: str, **context):
     """Open the device at ``url`` as a port of ``kind``; context goes to ``from_url``."""
     parsed = parse_url(url)
     return driver_class(kind, parsed.scheme).from_url(parsed, **context)
+
+
+def open_base(url: str, scenario, clock=None):
+    """The motor base of ``url`` as ``qbot run`` opens it: behind its guard process
+    (:mod:`drivers.base_guard`) when the scenario's ``failsafe.guard`` is on."""
+    fs = scenario.failsafe
+    if fs.guard:
+        from .registry import resolve
+
+        return resolve("base.guard").from_url(parse_url(url), robot_model=scenario.robot_model, clock=clock,
+                                              timeout=fs.guard_timeout)
+    return open_device("base", url, robot_model=scenario.robot_model, clock=clock)

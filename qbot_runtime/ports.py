@@ -127,7 +127,11 @@ class Radio(_Port):
 
     @abc.abstractmethod
     def poll(self) -> list[tuple[bytes, RadioMeta]]:
-        """Every frame received since the last poll, oldest first; never blocks."""
+        """Every frame received since the last poll, oldest first; never blocks.
+
+        A driver may take ``poll(limit=n)``: then at most ``n`` frames are returned and the
+        rest stay queued in the driver, whose own bounds drop and count a flood
+        (:class:`~qbot_runtime.node.RobotNode` passes its per-tick budget)."""
 
     @property
     @abc.abstractmethod

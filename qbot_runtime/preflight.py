@@ -29,7 +29,7 @@ import threading
 import time
 from dataclasses import asdict, dataclass, field
 
-from .device_url import open_device
+from .device_url import open_base, open_device
 from .errors import PacketError, QbotError
 from .robot_config import RobotConfig
 
@@ -214,13 +214,14 @@ def run_preflight(rc: RobotConfig, wait_s: float = 2.0, listen_s: float | None =
     if listen_s is None:
         listen_s = wait_s
     reports = []
-    context = {"radio": {}, "mocap": {}, "sensor": {}, "base": {"robot_model": rc.scenario.robot_model}}
+    context = {"radio": {}, "mocap": {}, "sensor": {}}
     listening = None  # (radio, its report index, thread, result, done event)
     try:
         for kind in KINDS:
             url = getattr(rc.devices, kind)
-            try:
-                dev = open_device(kind, url, **context[kind])
+            try:  # the base as qbot run opens it: behind its guard process with failsafe.guard
+                dev = (open_base(url, rc.scenario, None) if kind == "base"
+                       else open_device(kind, url, **context[kind]))
             except QbotError as exc:
                 reports.append(DeviceReport(kind, url, False, error=str(exc)))
                 continue

@@ -46,7 +46,7 @@ from pathlib import Path
 import numpy as np
 
 from .clocks import MonotonicClock
-from .device_url import driver_class, open_device, parse_url
+from .device_url import driver_class, open_base, open_device, parse_url
 from .errors import ConfigError, QbotError
 from .failsafe import LOST_CAUSES, Failsafe, Mode, Observation, Watchdog, command_for
 from .limits import check_memory
@@ -54,7 +54,6 @@ from .loop import FixedRateLoop, StageTimer, pin_cpus, status_line, try_realtime
 from .mavlink_codec import MavlinkCodec, load_key
 from .pf_kernels import warm_up
 from .node import RobotNode
-from .registry import resolve
 from .reopen import wrap
 from .robot import RobotCore, TickInput, TickOutput
 from .robot_config import RobotConfig
@@ -151,14 +150,6 @@ def check_device_urls(rc: RobotConfig) -> dict[str, str]:
                 except NotImplementedError:
                     pass
     return urls
-
-
-def open_base(url: str, sc, clock):
-    """The motor base of ``url``: behind the guard process with ``failsafe.guard``."""
-    if sc.failsafe.guard:
-        return resolve("base.guard").from_url(parse_url(url), robot_model=sc.robot_model, clock=clock,
-                                              timeout=sc.failsafe.guard_timeout)
-    return open_device("base", url, robot_model=sc.robot_model, clock=clock)
 
 
 class RobotRuntime:

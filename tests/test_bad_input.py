@@ -96,6 +96,8 @@ def test_scenario_values_out_of_range(emu, tmp_path, capsys, override, key, reas
     ("base", "kobuki://{dev}/robot1-base?v_max=nan", "v_max=nan must be a number in (0, 0.7]"),
     ("base", "kobuki://{dev}/robot1-base?accel=-1", "accel=-1 must be a number in (0, 20]"),
     ("base", "create://{dev}/robot1-base?baud=1", "baud=1 must be one of"),
+    ("mocap", "natnet://127.0.0.1?rigid_body=qbot1&timeout=inf", "timeout=inf must be a number in (0, 60]"),
+    ("mocap", "natnet://127.0.0.1?rigid_body=qbot1&command_port=70000", "command_port=70000 must be a number in [1, 65535]"),
 ])
 def test_device_options_out_of_range(emu, tmp_path, capsys, kind, url, says):
     dev = emu.device_path("base", 1).parent

@@ -51,17 +51,20 @@ def test_preflight_passes_against_the_emulators(emulation, tmp_path):
         radio = reports[0].info
         assert radio["max_payload"] == 84 and radio["firmware"]
         assert reports[1].info["tracked"] is True
+        base = reports[3].info  # opened as qbot run opens it: behind its guard process
+        assert base["guard_pid"] > 0 and base["guard_timeout"] == 0.2 and base["battery_v"] > 0
     out = tmp_path / "pf.json"
     assert main(["preflight", str(emulation.robot_files[2]), "--json", str(out)]) == 0
     doc = json.loads(out.read_text())
     assert doc["ok"] is True and doc["robot"] == 2
 
 
-def _edited(path, tmp_path, **devices):
+def _edited(path, tmp_path, overrides=(), **devices):
     import yaml
 
     data = yaml.safe_load(path.read_text())
     data["devices"].update(devices)
+    data["overrides"] = list(data.get("overrides", [])) + list(overrides)
     data["scenario"] = str(path.parent / data["scenario"])
     data["security"]["key_file"] = str(path.parent / data["security"]["key_file"])
     new = tmp_path / "robot.yaml"
@@ -100,7 +103,8 @@ def test_preflight_reports_a_base_that_cannot_be_stopped_and_goes_on(emulation, 
     from qbot_runtime import device_url
 
     monkeypatch.setitem(device_url.SCHEMES["base"], "stuck", f"{__name__}:_BaseThatCannotStop")
-    bad = _edited(emulation.robot_files[1], tmp_path, base="stuck:///dev/null")
+    # an in-process test double cannot run behind the guard process: the guard is off for it
+    bad = _edited(emulation.robot_files[1], tmp_path, base="stuck:///dev/null", overrides=["failsafe.guard=false"])
     reports = run_preflight(load_robot_config(bad), wait_s=0.5)
     assert [r.kind for r in reports] == ["radio", "mocap", "sensor", "base", "key"]
     base = reports[3]
