@@ -36,7 +36,9 @@ tick's inputs and outputs; ``qbot replay`` runs the same class on a log's inputs
 from __future__ import annotations
 
 import collections
+import gc
 import math
+import os
 import signal
 import sys
 import threading
@@ -418,12 +420,14 @@ class RobotRuntime:
         self.mode = Mode.RUN
         self.loop = FixedRateLoop(1.0 / self.sc.sim.dt, self.clock, self.tick)
         self.watchdog.start()
+        restore_gc = quiet_gc()
         try:
             self.stats = self.loop.run(duration=duration, stop_event=self.stop_event)
         except BaseException as exc:
             self.crashed = exc
             raise
         finally:
+            restore_gc()
             if self.status:
                 print(file=self.out)
 
@@ -491,6 +495,29 @@ class RobotRuntime:
 
     def __exit__(self, *exc):
         self.close()
+
+
+def quiet_gc(young: int = 50_000):
+    """Keep Python's cyclic garbage collector out of the loop's way.
+
+    Everything alive after opening (the modules, numba's compiled kernels, the drivers) is
+    moved out of the collector's reach (``gc.freeze``), so a full collection no longer walks
+    it: those took 15-37 ms here, twice in 8 s, each a burst of late ticks. The young
+    generation is collected after ``young`` allocations instead of 700, so the loop's many
+    short-lived objects (freed by reference counting anyway) cost a collection far less often.
+    Returns a callable that puts the collector back as it was.
+    """
+    if os.environ.get("QBOT_GC_DEFAULT"):  # for measuring the difference
+        return lambda: None
+    before = gc.get_threshold()
+    gc.collect()
+    gc.freeze()
+    gc.set_threshold(young, before[1], before[2])
+
+    def restore() -> None:
+        gc.unfreeze()
+        gc.set_threshold(*before)
+    return restore
 
 
 def _interrupt(*_):

@@ -339,3 +339,19 @@ def test_report_separates_runs_of_one_scenario_with_other_settings(tmp_path, cap
     assert "2 trial(s), 2 scenario(s)" in out
     assert "scenario paper_case1 [particle_filter.particles=200]: 1 trial(s)" in out
     assert "scenario paper_case1 [particle_filter.particles=300]: 1 trial(s)" in out
+
+
+def test_quiet_gc_freezes_the_heap_for_the_loop_and_puts_the_collector_back(monkeypatch):
+    import gc
+
+    from qbot_runtime.runtime import quiet_gc
+
+    monkeypatch.delenv("QBOT_GC_DEFAULT", raising=False)
+    before = gc.get_threshold()
+    restore = quiet_gc(young=12345)
+    try:
+        assert gc.get_freeze_count() > 1000  # the imported modules are out of the collector's reach
+        assert gc.get_threshold()[0] == 12345
+    finally:
+        restore()
+    assert gc.get_freeze_count() == 0 and gc.get_threshold() == before
