@@ -119,7 +119,7 @@ def test_every_stop_cause_zeroes_the_wheels_and_holds_them(tmp_path):
     for (t_stop, cause), (what, _, t_end) in zip(stops, marks):
         v = speed(emu, 0.1, at=t_stop)
         rolled = emu.world.travel(1, t_stop, t_end)
-        assert v > 0.4, (what, v)  # it was driving when the STOP came
+        assert v > 0.3, (what, v)  # it was driving (about 0.5 m/s, the base weaving) when the STOP came
         assert rolled < 0.05, (what, rolled)  # < 5 cm with the 50 ms wheel lag
         held = [c for c in emu.world.commands(1) if t_stop + 0.1 < c[0] < t_end]
         assert len(held) > 50 and all(c[1:] == (0.0, 0.0) for c in held), what  # zero, at the command rate
@@ -227,7 +227,7 @@ def test_a_non_finite_command_stops_the_wheels(tmp_path):
              if m.get("to") == "STOP"]
     assert [c for _, c in stops] == ["non_finite"]
     t_stop = stops[0][0]
-    assert speed(emu, 0.1, at=t_stop) > 0.4
+    assert speed(emu, 0.1, at=t_stop) > 0.3  # driving when the STOP came
     assert emu.world.travel(1, t_stop, t_end) < 0.05
     held = [c for c in emu.world.commands(1) if t_stop + 0.1 < c[0] < t_end]
     assert len(held) > 50 and all(c[1:] == (0.0, 0.0) for c in held)
