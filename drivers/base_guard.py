@@ -28,6 +28,7 @@ type    direction   payload
 ======  ==========  ============================================================
 ``S``   to guard    ``<dd`` wheel linear speed set-points v_l, v_r (m/s)
 ``Z``   to guard    stop: zero at once, latched
+``A``   to guard    re-arm after a timeout stop (the operator's restart)
 ``C``   to guard    close: zero, the base's shutdown bytes, release the port, exit
 ``R``   to client   JSON: the link opened (its ``info()``)
 ``E``   to client   UTF-8: the link could not be opened (the guard exits)
@@ -40,7 +41,10 @@ type    direction   payload
 Timing: the client sends a set-point at most every 5 ms (and at once when the wheels
 start or stop), so a healthy loop refreshes the guard about 200 times a second; the guard
 waits on the socket with a deadline at the timeout, so it acts within about a millisecond
-of it. On end-of-file (the control process was killed or crashed) the guard commands
+of it. A timeout stop *latches*: set-points that come after it (a thawed loop finishing
+the tick it was frozen in) are ignored and counted until the client re-arms the guard
+(``A``), which ``qbot run`` does only on the operator's restart, after its own failsafe has
+seen the stop (a STOP, cause ``loop_stall``). On end-of-file (the control process was killed or crashed) the guard commands
 zero at once, keeps sending zero at the base's command rate for ``linger`` s, sends the
 shutdown bytes and exits. The guard runs in its own session (a Ctrl-C meant for ``qbot
 run`` does not reach it), ignores SIGINT and closes the base cleanly on SIGTERM.
@@ -120,10 +124,13 @@ class GuardLink(WheelLink):
         self._lock = threading.Lock()
         ours, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
         self._sock = ours
-        cmd = [python, "-m", "drivers.base_guard", "--fd", str(theirs.fileno()), "--timeout", repr(self.timeout),
-               "--linger", repr(float(linger)), url]
+        # -P: the current folder is not on the guard's import path (a drivers/ there must not shadow
+        # the installed one); its output goes nowhere, its errors come over the socket (L, E)
+        cmd = [python, "-P", "-m", "drivers.base_guard", "--fd", str(theirs.fileno()), "--timeout",
+               repr(self.timeout), "--linger", repr(float(linger)), url]
         try:
             self.proc = subprocess.Popen(cmd, pass_fds=(theirs.fileno(),), stdin=subprocess.DEVNULL,
+                                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                                          start_new_session=True)
         except OSError as exc:
             ours.close()
@@ -180,6 +187,10 @@ class GuardLink(WheelLink):
         self._last_speeds, self._last_send = (0.0, 0.0), time.monotonic()
         self._send(b"Z", wait=0.05)
 
+    def rearm(self) -> None:
+        """Release the guard's timeout latch (the operator's restart)."""
+        self._send(b"A", wait=0.05)
+
     def info(self) -> dict:
         out = dict(self._info)
         out.update({"guard_pid": self.proc.pid, "guard_timeout": self.timeout, "guard_stops": self.guard_stops,
@@ -192,7 +203,12 @@ class GuardLink(WheelLink):
             if self._closed:
                 return
             self._closed = True
-        self._send(b"C", wait=0.2)
+        self._send(b"C", wait=0.2, closing=True)
+        if self._io_error is not None:  # C may not have gone: end-of-file makes the guard zero and exit
+            try:
+                self._sock.shutdown(socket.SHUT_RDWR)
+            except OSError:
+                pass
         try:
             self.proc.wait(timeout=3.0)
         except subprocess.TimeoutExpired:
@@ -203,8 +219,8 @@ class GuardLink(WheelLink):
         self._sock.close()
 
     # ---- internals ------------------------------------------------------------------------
-    def _send(self, data: bytes, wait: float = 0.0) -> None:
-        if self._io_error is not None:
+    def _send(self, data: bytes, wait: float = 0.0, closing: bool = False) -> None:
+        if self._io_error is not None or (self._closed and not closing):
             return
         try:
             if wait > 0:
@@ -215,8 +231,8 @@ class GuardLink(WheelLink):
             self.sent += 1
         except BlockingIOError:
             self.send_failures += 1  # the guard is not reading; its own timer covers this
-        except OSError as exc:
-            self._io_error = self._io_error or f"the base guard is gone ({exc.strerror or exc})"
+        except (OSError, ValueError) as exc:  # ValueError: the socket was closed under us
+            self._io_error = self._io_error or f"the base guard is gone ({getattr(exc, 'strerror', None) or exc})"
 
     def _read_loop(self) -> None:
         while True:
@@ -238,16 +254,23 @@ class GuardLink(WheelLink):
                 try:
                     self._info = json.loads(body)
                 except ValueError:
-                    pass
+                    continue
+                stalls = self._info.get("guard_stalls")
+                if isinstance(stalls, int) and stalls > self.guard_stops:  # a T lost to a full buffer
+                    self._guard_stopped(stalls - self.guard_stops, "the guard stopped the wheels (reported late)")
             elif kind == b"T" and len(body) == _SILENCE.size:
-                self.guard_stops += 1
-                self._last_speeds = (0.0, 0.0)
-                callback = self.on_stopped
-                if callback is not None:
-                    silent = _SILENCE.unpack(body)[0]
-                    callback(f"the guard stopped the wheels: no set-point for {silent:.3f} s")
+                silent = _SILENCE.unpack(body)[0]
+                self._guard_stopped(1, f"the guard stopped the wheels: no set-point for {silent:.3f} s")
             elif kind == b"L":
                 self._io_error = body.decode("utf-8", "replace")
+
+    def _guard_stopped(self, n: int, reason: str) -> None:
+        self.guard_stops += n
+        self._last_speeds = (0.0, 0.0)
+        callback = self.on_stopped
+        if callback is not None:
+            for _ in range(n):
+                callback(reason)
 
     def _kill(self) -> None:
         if self.proc.poll() is None:
@@ -292,6 +315,8 @@ class Guard:
         self.sock, self.link, self.timeout, self.linger = sock, link, timeout, linger
         self.stalls = 0
         self.dropped = 0
+        self.ignored = 0  #: set-points refused while latched after a timeout
+        self.latched = False
         self._moving = False
         self._last = time.monotonic()
         self._terminate = False
@@ -327,7 +352,8 @@ class Guard:
             now = time.monotonic()
             if now >= next_info:
                 info = dict(link.info())
-                info.update(guard_stalls=self.stalls, guard_dropped=self.dropped)
+                info.update(guard_stalls=self.stalls, guard_dropped=self.dropped, guard_ignored=self.ignored,
+                            guard_latched=self.latched)
                 self._send(b"I" + _json(info))
                 next_info = now + INFO_PERIOD
             wait = min(next_info - now, 0.05)
@@ -345,6 +371,7 @@ class Guard:
             if self._moving and now - self._last >= self.timeout:
                 link.stop()
                 self._moving = False
+                self.latched = True  # until the client re-arms: the run must see the stop first
                 self.stalls += 1
                 self._send(b"T" + _SILENCE.pack(now - self._last))
 
@@ -366,7 +393,9 @@ class Guard:
             self._last = time.monotonic()
             if kind == b"S" and len(data) == 1 + _SPEEDS.size:
                 v_l, v_r = _SPEEDS.unpack_from(data, 1)
-                if math.isfinite(v_l) and math.isfinite(v_r):
+                if self.latched:
+                    self.ignored += 1
+                elif math.isfinite(v_l) and math.isfinite(v_r):
                     link.set_speeds(v_l, v_r)
                     self._moving = (v_l, v_r) != (0.0, 0.0)
                 else:
@@ -375,6 +404,8 @@ class Guard:
             elif kind == b"Z":
                 link.stop()
                 self._moving = False
+            elif kind == b"A":
+                self.latched = False
             elif kind == b"C":
                 link.close()
                 return "closed"
@@ -404,13 +435,21 @@ def main(argv=None) -> int:
     guard = Guard(sock, link, args.timeout, args.linger)
     signal.signal(signal.SIGTERM, guard.terminate)
     signal.signal(signal.SIGHUP, guard.terminate)
-    info = dict(link.info())
-    info["guard_pid"] = os.getpid()
-    sock.send(b"R" + _json(info))
     try:
+        info = dict(link.info())
+        info["guard_pid"] = os.getpid()
+        sock.send(b"R" + _json(info))
         outcome = guard.serve()
+    except OSError:  # the client went away while we opened: nothing to serve
+        outcome = "client gone"
+    except Exception as exc:  # noqa: BLE001 - a bug here must still stop the wheels and say why
+        try:
+            sock.send(b"L" + f"{link.where}: the base guard failed: {type(exc).__name__}: {exc}".encode())
+        except OSError:
+            pass
+        outcome = "link failed"
     finally:
-        link.close()
+        link.close()  # zero, the shutdown bytes, the port released (idempotent)
     return 3 if outcome == "link failed" else 0
 
 

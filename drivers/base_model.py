@@ -520,7 +520,8 @@ class SpeedBase(MotorBase):
         self._speeds: WheelSpeeds | None = None
         self._speeds_new = False
         self.last_feedback_t: float | None = None  #: self.clock time of the newest reading
-        self.link_stops: list[str] = []  #: reasons the link stopped the wheels by itself
+        self.link_stop_count = 0  #: times the link stopped the wheels by itself (a guard's timeout)
+        self.link_stops: deque[str] = deque(maxlen=100)  #: the reasons, newest last
         link.on_speeds = self._on_speeds
         link.on_stopped = self._on_link_stopped
 
@@ -607,7 +608,8 @@ class SpeedBase(MotorBase):
         """Preflight facts: the link's, and the model's counters."""
         out = dict(self.link.info())
         out.update({"commands": self.model.commands, "rejected_commands": self.model.rejected,
-                    "model_stopped": self.model.stopped, "link_stops": list(self.link_stops)})
+                    "model_stopped": self.model.stopped, "link_stop_count": self.link_stop_count,
+                    "link_stops": list(self.link_stops)})
         return out
 
     def close(self) -> None:
@@ -634,3 +636,11 @@ class SpeedBase(MotorBase):
     def _on_link_stopped(self, reason: str) -> None:
         self.model.stop()  # the next command integrates from rest, not from before the stall
         self.link_stops.append(reason)
+        self.link_stop_count += 1
+
+    def rearm(self) -> None:
+        """The operator's restart after a STOP: a link that stopped the wheels by itself (a
+        guard's timeout) and latched takes set-points again. A no-op for links that do not latch."""
+        fn = getattr(self.link, "rearm", None)
+        if fn is not None:
+            fn()

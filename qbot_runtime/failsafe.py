@@ -24,7 +24,8 @@ Rules (checked every tick, first matching row wins)
 condition                                               mode    cause
 ======================================================  ======  =====================
 ``finite`` false, or NaN/inf in a position or an age    STOP    ``non_finite``
-the previous tick was ``watchdog_timeout`` (0.2 s) ago   STOP    ``loop_stall``
+the previous tick was ``watchdog_timeout`` (0.2 s) ago,  STOP    ``loop_stall``
+or the guard or the watchdog stopped the wheels
 position outside the arena grown by geofence_margin     STOP    ``geofence``
 no valid pose for ``mocap_timeout`` (0.5 s)             STOP    ``mocap_timeout``
 the base's link failed (reopening)                      STOP    ``base_lost``
@@ -41,8 +42,10 @@ none of the above                                       RUN     (none)
 ======================================================  ======  =====================
 
 ``loop_stall``: the process was frozen or starved for as long as the guard process and the
-watchdog take to stop the wheels; it does not drive off again by itself, the operator
-restarts it. It holds on the one tick that saw the gap, so a restart is not refused for it.
+watchdog take to stop the wheels (the tick gap, or either of them reporting a stop: the
+guard counts from the last set-point, which can be a few ms older than the last tick); it
+does not drive off again by itself, the operator restarts it (which also re-arms the guard's
+latch). It holds on the one tick that saw it, so a restart is not refused for it.
 
 ``log_error`` is a STOP cause with ``log_error: stop`` and no cause at all with
 ``log_error: run`` (the robot runs on unlogged; the status line and exit status still say
@@ -206,6 +209,8 @@ class Observation:
         False once the trial log could not be written.
     tick_gap
         seconds since the previous tick (None on the first).
+    stalled
+        the guard process or the watchdog thread stopped the wheels since the last tick.
     """
 
     t: float
@@ -220,6 +225,7 @@ class Observation:
     lost: frozenset = frozenset()
     log_ok: bool = True
     tick_gap: float | None = None
+    stalled: bool = False
 
 
 @dataclass(frozen=True)
@@ -346,7 +352,7 @@ class Failsafe:
         position_ok = obs.position is not None and all_finite(obs.position)
         if not obs.finite or not all_finite(numbers) or (obs.position is not None and not position_ok):
             causes.append(Cause.NON_FINITE)
-        if obs.tick_gap is not None and not obs.tick_gap < cfg.watchdog_timeout:
+        if obs.stalled or (obs.tick_gap is not None and not obs.tick_gap < cfg.watchdog_timeout):
             causes.append(Cause.LOOP_STALL)
 
         if position_ok and obs.arena is not None:

@@ -18,6 +18,7 @@ robot's own id (:attr:`RobotNode.conflicts`).
 from __future__ import annotations
 
 import inspect
+import math
 
 from .errors import PacketError
 from .ports import Mocap, MotorBase, Radio, SignalSensor
@@ -25,6 +26,7 @@ from .robot import RobotCore, TickInput, TickOutput
 
 
 class RobotNode:
+    RESTOP = 0.1  #: s between two stops told to a base in STOP
     def __init__(self, core: RobotCore, mocap: Mocap, sensor: SignalSensor, base: MotorBase,
                  radio: Radio, codec):
         self.core = core
@@ -41,6 +43,7 @@ class RobotNode:
         self.unsent = 0
         self.last_rx: list = []  #: (raw bytes, decoded message) of the packets of the last sense()
         self.stopped = False  #: the base was told to stop and has had no command since
+        self._stop_told = -math.inf  # when the base was last told to stop
 
     def sense(self, t: float) -> TickInput:
         """Poll every port once; decode at most :attr:`rx_budget` packets (bad ones dropped
@@ -84,13 +87,20 @@ class RobotNode:
         return f"CONFLICT id{'s' if len(active) > 1 else ''} {','.join(map(str, active))}"
 
     def act(self, out: TickOutput, command: tuple[float, float] | None, broadcast: bool = True,
-            hold: bool = False) -> bytes | None:
+            hold: bool = False, t: float | None = None) -> bytes | None:
         """Command the base (None: stop it; ``hold``: the failsafe's HOLD torques) and send
-        the packet of ``out``; returns its bytes."""
+        the packet of ``out``; returns its bytes.
+
+        A stop is told on entering and, given the tick's time ``t``, again every
+        :attr:`RESTOP` s while it lasts: the base itself holds zero (MotorBase.stop), and
+        the repeat makes sure one lost stop message (a full socket to a guard) cannot leave
+        the wheels at their last set-point.
+        """
         if command is None:
-            if not self.stopped:  # once on entering: the base itself holds zero (MotorBase.stop)
+            if not self.stopped or (t is not None and t - self._stop_told >= self.RESTOP):
                 self.base.stop()
                 self.stopped = True
+                self._stop_told = -math.inf if t is None else t
         else:
             if hold:
                 self.base.hold(*command)

@@ -107,6 +107,10 @@ class MotorBase(_Port):
         """Newest encoder reading, or None if the base has no encoders / nothing new."""
         return None
 
+    def rearm(self) -> None:  # noqa: B027 - optional
+        """The operator's restart after a STOP (a base whose guard latched takes commands
+        again); nothing for a base without a latch."""
+
 
 @dataclass
 class RadioCounters:

@@ -204,6 +204,10 @@ class ReopeningBase(Reopening, MotorBase):
     def wheel_speeds(self) -> WheelSpeeds | None:
         return self._call("wheel_speeds", None)
 
+    def rearm(self) -> None:
+        if not self.lost and hasattr(self._dev, "rearm"):
+            self._call("rearm", None)
+
     def feedback_age(self, now: float) -> float | None:
         """Seconds since the base last reported (None if it cannot tell, or while lost)."""
         if self.lost:

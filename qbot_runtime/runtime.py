@@ -103,7 +103,7 @@ class Supervisor:
                           position=out.hand if out.has_state else None, arena=self.arena,
                           finite=finite, restart_requested=restart,
                           base_feedback_age=dev.get("base_age"), lost=frozenset(dev.get("lost", ())),
-                          log_ok=dev.get("log_ok", True), tick_gap=gap)
+                          log_ok=dev.get("log_ok", True), tick_gap=gap, stalled=bool(dev.get("stall", False)))
         dec = self.failsafe.step(obs)
         if dec.mode is Mode.RUN and out.has_state:
             tau = out.tau
@@ -185,7 +185,8 @@ class RobotRuntime:
         self.log_error_t: float | None = None  #: when the loop saw the log fail (its clock)
         self.log_error_detected_after: float | None = None  #: s from the failed write to the loop seeing it
         self._created_log = False
-        self._guard_stops_seen = 0
+        self._guard_seen: tuple = (None, 0)  # (the opened base, its guard stops seen)
+        self._watchdog_seen = 0
         self._conflicts_logged: dict[int, tuple[int, float]] = {}
 
     # -- opening -------------------------------------------------------------------------
@@ -292,7 +293,13 @@ class RobotRuntime:
             self.log_error_detected_after = t - log.error_time if log.error_time is not None else None
             self._warn(f"the trial log cannot be written ({self.log_error}): failsafe.log_error = "
                        f"{self.sc.failsafe.log_error}")
-        return {"lost": lost, "base_age": base_age, "log_ok": self.log_error is None}
+        state = {"lost": lost, "base_age": base_age, "log_ok": self.log_error is None}
+        # the guard or the watchdog stopped the wheels by itself: this process was frozen or starved
+        stalls = self.watchdog.stalls
+        if self._guard_stops() or stalls > self._watchdog_seen:
+            state["stall"] = True
+        self._watchdog_seen = stalls
+        return state
 
     def _check_conflicts(self, t: float) -> None:
         """A robot id heard from a second source (or our own id heard): log it once per id
@@ -313,13 +320,23 @@ class RobotRuntime:
                 self.log.write("/failsafe", t, {"t": t, "event": "id_conflict", "device": "radio", "robot": rid,
                                                 "bound": rec.bound, "sources": dict(rec.sources), "dropped": rec.dropped})
 
-    def _drain_events(self) -> None:
-        base = self.devices["base"]
-        stops = getattr(base, "link_stops", None)
-        if stops is not None and len(stops) > self._guard_stops_seen:
-            for reason in list(stops)[self._guard_stops_seen:]:
+    def _guard_stops(self) -> int:
+        """New stops the base's guard made by itself since the last call (per opened base)."""
+        dev = self.devices["base"].device  # None while lost
+        count = getattr(dev, "link_stop_count", None)
+        if dev is None or count is None:
+            return 0
+        if self._guard_seen[0] is not dev:
+            self._guard_seen = (dev, 0)
+        new = count - self._guard_seen[1]
+        if new > 0:
+            reasons = list(dev.link_stops)[-new:]
+            for reason in reasons:
                 self._device_event("base", "guard_stop", reason)
-            self._guard_stops_seen = len(stops)
+            self._guard_seen = (dev, count)
+        return max(new, 0)
+
+    def _drain_events(self) -> None:
         while self._pending_events:
             ev = self._pending_events.popleft()
             if len(self.events) < 1000:
@@ -365,8 +382,10 @@ class RobotRuntime:
         self._drain_events()  # a device lost while sensing is logged before the transition it causes
         self._check_conflicts(t)
         dec, command = self.supervisor.decide(inp, out, restart, devices)
+        if dec.transition is not None and dec.transition.to_mode is Mode.RUN and dec.transition.from_mode is Mode.STOP:
+            self.devices["base"].rearm()  # the operator's restart releases a guard's latch too
         # the step fired only if the last mode was RUN; a lost radio takes no packet
-        tx = self.node.act(out, command, hold=dec.mode is Mode.HOLD)
+        tx = self.node.act(out, command, hold=dec.mode is Mode.HOLD, t=t)
         if self.logger is not None:
             self.logger.tick(k, inp, out, dec, command, restart, self.node.last_rx, tx, devices)
         timer.mark("io")

@@ -126,7 +126,7 @@ def guarded_kobuki(wheels, timeout=0.2):
     return emu, base
 
 
-def test_the_guard_stops_a_silent_client_within_its_timeout_and_resumes():
+def test_the_guard_stops_a_silent_client_latches_and_drives_again_only_when_rearmed():
     wheels = LaggingWheels(delay=0.0)
     emu, base = guarded_kobuki(wheels)
     try:
@@ -138,10 +138,16 @@ def test_the_guard_stops_a_silent_client_within_its_timeout_and_resumes():
         assert zero and 0.15 < zero[0] - t_silent <= 0.25
         assert all(c == (0.0, 0.0) for t, c, _ in samples if t >= zero[0])
         time.sleep(0.3)
-        assert base.link.guard_stops == 1 and "no set-point" in base.link_stops[0]
+        assert base.link.guard_stops == 1 and base.link_stop_count == 1 and "no set-point" in base.link_stops[0]
         assert base.model.stopped  # the model restarts from rest, not from before the stall
+        # the thawed client commands again: the guard stays latched, the wheels stay at zero
         drive_for(base, 0.5)
-        assert min(wheels.commanded()) > 0.05  # commands again: driving again
+        assert wheels.commanded() == (0.0, 0.0)
+        time.sleep(0.3)
+        assert base.info()["guard_ignored"] > 50 and base.info()["guard_latched"] is True
+        base.rearm()  # the operator's restart
+        drive_for(base, 0.5)
+        assert min(wheels.commanded()) > 0.05  # driving again
     finally:
         base.close()
         emu.close()
@@ -168,25 +174,33 @@ while True:
     time.sleep(0.001)
 """
         client = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
-        guard_pid = int(client.stdout.readline())
-        end = time.monotonic() + 10
-        while min(wheels.commanded()) < 0.3 and time.monotonic() < end:
-            time.sleep(0.01)
-        assert min(wheels.commanded()) > 0.3
-        t_kill = time.monotonic()
-        os.kill(client.pid, signal.SIGKILL)  # the guard's timeout is 5 s: the end-of-file must do it
+        try:
+            guard_pid = int(client.stdout.readline())
+            end = time.monotonic() + 10
+            while min(wheels.commanded()) < 0.3 and time.monotonic() < end:
+                time.sleep(0.01)
+            assert min(wheels.commanded()) >= 0.3
+            t_kill = time.monotonic()
+        finally:
+            os.kill(client.pid, signal.SIGKILL)  # the guard's timeout is 5 s: the end-of-file must do it
         client.wait(5)
         samples = watch(wheels, 0.5)
         zero = [t for t, c, _ in samples if c == (0.0, 0.0)]
         assert zero and zero[0] - t_kill <= 0.1
         assert all(c == (0.0, 0.0) for t, c, _ in samples if t >= zero[0])
         end = time.monotonic() + 5
-        while time.monotonic() < end:
-            try:
-                os.kill(guard_pid, 0)
-            except ProcessLookupError:
-                break
+        while time.monotonic() < end and not _exited(guard_pid):
             time.sleep(0.05)
-        else:
-            raise AssertionError("the guard did not exit after its client died")
+        assert _exited(guard_pid), "the guard did not exit after its client died"
         assert emu.last_control == (0, 0)
+
+
+def _exited(pid: int) -> bool:
+    """The process is gone or a zombie (exited, not yet reaped by whoever adopted it)."""
+    from pathlib import Path
+
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (OSError, IndexError):
+        return True
+    return state in ("Z", "X")

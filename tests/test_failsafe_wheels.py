@@ -165,7 +165,41 @@ def test_sigstop_of_the_run_process_is_caught_by_the_guard(tmp_path):
     records = [m for _, _, m in open_log(log).messages(["/failsafe", "/watchdog"])]
     guard = [m for m in records if m.get("event") == "guard_stop"]
     assert guard and "no set-point" in guard[0]["detail"]
-    assert [(m["to"], m["cause"]) for m in records if "to" in m] == [("STOP", "loop_stall"), ("RUN", "restart")]
+    modes = [(m["to"], m["cause"]) for m in records if "to" in m]
+    stop = modes.index(("STOP", "loop_stall"))  # (a loaded machine may add mocap_stale HOLDs around it)
+    assert ("RUN", "restart") in modes[stop:]
+
+
+def test_a_freeze_shorter_than_the_stall_limit_that_the_guard_catches_still_stops_the_run(tmp_path):
+    """guard_timeout 0.05 s, watchdog_timeout 0.2 s, a 0.12 s freeze: the guard stops the
+    wheels, the thawed loop's own tick gap is no stall; the guard's latch and its report
+    keep the wheels at zero, and the run goes to STOP until the operator's restart."""
+    import yaml
+
+    log = tmp_path / "r1.mcap"
+    with lab(tmp_path) as emu:
+        doc = yaml.safe_load(emu.robot_files[1].read_text())
+        doc["overrides"] = list(doc.get("overrides", [])) + ["failsafe.guard_timeout=0.05"]
+        robot = emu.robot_files[1].with_name("robot1-shortguard.yaml")
+        robot.write_text(yaml.safe_dump(doc))
+        proc = subprocess.Popen([sys.executable, "-m", "qbot_runtime.cli", "run", str(robot), "--log", str(log),
+                                 "--quiet"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        try:
+            for _ in range(3):
+                wait(lambda: speed(emu) > 0.4, 30, "driving", proc)
+                t_freeze = time.monotonic()
+                os.kill(proc.pid, signal.SIGSTOP)
+                time.sleep(0.12)
+                os.kill(proc.pid, signal.SIGCONT)
+                time.sleep(1.0)
+                assert zero_since(emu, t_freeze + 0.1)  # never driven again by itself
+                assert emu.world.travel(1, t_freeze + 0.15) < 0.05
+                proc.send_signal(signal.SIGUSR1)  # the operator's restart
+        finally:
+            if proc.poll() is None:
+                finish(proc)
+    modes = [(m["to"], m["cause"]) for _, _, m in open_log(log).messages(["/failsafe"]) if "to" in m]
+    assert modes.count(("STOP", "loop_stall")) == 3 and modes.count(("RUN", "restart")) == 3
 
 
 def test_sigkill_of_the_run_process_leaves_the_wheels_stopped(tmp_path):
