@@ -541,14 +541,16 @@ class SpeedBase(MotorBase):
         """The options every serial speed base has, validated: ``baud`` (one of ``bauds``),
         ``timeout``, ``v_max`` (at most ``v_top``), ``accel``, ``rate``, ``follow_tau``."""
         url.check_options(known)
+        if not url.path or url.path == "/":
+            raise DeviceInitError(f"{url.text}: no serial device path (e.g. {url.scheme}:///dev/ttyUSB0)")
         baud = url.option("baud", baud, int)
         if baud not in bauds:
             raise DeviceInitError(f"{url.text}: option baud={baud} must be one of {', '.join(map(str, bauds))}")
         return {"baud": baud,
                 "timeout": url.number("timeout", 1.0, 0.0, 60.0),
-                "v_max": url.number("v_max", v_max, 0.0, v_top),
-                "accel": url.number("accel", 1.0, 0.0, 20.0),
-                "rate": url.number("rate", 50.0, 0.0, 200.0),
+                "v_max": url.number("v_max", v_max, 0.01, v_top, lo_open=False),
+                "accel": url.number("accel", 1.0, 0.05, 20.0, lo_open=False),
+                "rate": url.number("rate", 50.0, 5.0, 200.0, lo_open=False),
                 "follow_tau": url.number("follow_tau", 0.25, -1.0, 10.0, lo_open=False)}
 
     @classmethod

@@ -251,7 +251,7 @@ class KobukiBase(SpeedBase):
     def url_options(cls, url: DeviceURL) -> dict:
         opts = cls.common_options(url, OPTIONS, BAUDS, 115200, 0.7, 0.7)
         opts["wheelbase"] = url.number("wheelbase", 0.230, 0.05, 1.0)
-        opts["ticks_per_m"] = url.number("ticks_per_m", TICKS_PER_M, 0.0, 1e6)
+        opts["ticks_per_m"] = url.number("ticks_per_m", TICKS_PER_M, 100.0, 1e6, lo_open=False)
         return opts
 
     @classmethod

@@ -111,6 +111,7 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--robot", type=int, default=None, metavar="ID", help="check that the file is this robot's")
     r.add_argument("--log", type=Path, default=None, metavar="PATH", help="MCAP log file (default: logs/robot<ID>-<time>.mcap)")
     r.add_argument("--no-log", action="store_true", help="run without a log")
+    r.add_argument("--overwrite", action="store_true", help="replace an existing file at --log (refused otherwise)")
     r.add_argument("--duration", type=_seconds, default=None, metavar="S", help="stop after S seconds (default: until Ctrl-C)")
     r.add_argument("--realtime", action="store_true", help="ask for SCHED_FIFO (warns when not permitted)")
     r.add_argument("--cpus", default=None, metavar="LIST", help="pin to these CPUs, e.g. 1 or 0,1")
@@ -330,6 +331,9 @@ def cmd_run(args) -> int:
     log = None
     if not args.no_log:
         log = args.log or Path("logs") / f"robot{rc.robot_id}-{time.strftime('%Y%m%d-%H%M%S')}.mcap"
+        if log.is_file() and log.stat().st_size > 0 and not args.overwrite:
+            raise ConfigError("exists (the log of an earlier trial, or another file): give another path, "
+                              "or --overwrite to replace it", source=f"--log {log}")
     cpus = None
     if args.cpus:
         try:
@@ -412,6 +416,8 @@ def cmd_sil(args) -> int:
     sc = load_scenario(args.config, args.overrides)  # one clean error before anything starts
     check_memory(sc, 1, len(sc.robots), source=args.config)  # one qbot run process per robot
     out = args.out or Path(f"sil-{time.strftime('%Y%m%d-%H%M%S')}")
+    if any((out / "trial").glob("robot*.mcap")):
+        raise ConfigError("holds the logs of an earlier rehearsal: give another --out", source=str(out / "trial"))
     print(f"sil: {args.duration:g} s in real time, logs in {out / 'trial'}", flush=True)
     robots, trial = run_sil(args.config, out, args.duration, base=args.base, overrides=args.overrides,
                             seed=args.seed)

@@ -240,6 +240,10 @@ class Scenario:
             return "sim.record_every", "must be >= sim.dt"
         if self.sim.duration / self.sim.dt > MAX_STEPS:
             return "sim.duration", f"is {self.sim.duration / self.sim.dt:.3g} steps of sim.dt; at most {MAX_STEPS:g}"
+        fs = self.failsafe
+        for name in ("watchdog_timeout", "guard_timeout", "mocap_stale"):  # a tick late by one period is not a fault
+            if getattr(fs, name) < 2 * self.sim.dt:
+                return f"failsafe.{name}", f"must be at least two control periods (2 x sim.dt = {2 * self.sim.dt:g} s)"
         return None
 
     # -- derived -----------------------------------------------------------------------

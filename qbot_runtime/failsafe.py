@@ -54,7 +54,10 @@ Base feedback is judged only once the base has reported once (a base without enc
 never "silent").
 
 - HOLD starts at once (the first tick a HOLD condition holds) and returns to RUN (cause
-  ``cleared``) on the first tick none holds.
+  ``cleared``) on the first tick none holds. A HOLD that lasts ``hold_timeout`` (3 s) becomes
+  a STOP (cause ``hold_timeout``): u = 0 keeps the robot's velocity, so a HOLD that never
+  clears (a sensor that does not come back, a log that cannot be written) would otherwise
+  cruise on in a straight line until the geofence. Waiting for the first pose is exempt.
 - "No valid pose for mocap_timeout" is measured two ways and the larger wins: the pose age
   itself, and how long the mocap has been continuously stale or invalid. So a caller whose
   ``pose_age`` counts from the newest frame, valid or not, still reaches STOP when tracking
@@ -99,7 +102,14 @@ from typing import Callable, Iterable, Literal
 
 from .clocks import MonotonicClock
 from .ports import Clock
-from .schema import key, non_negative, positive
+from .schema import key
+
+
+def seconds(hi: float, lo: float | None = None):
+    """A check for a duration key: in (0, hi], or [lo, hi] when ``lo`` is given."""
+    if lo is None:
+        return lambda v: 0 < v <= hi
+    return lambda v: lo <= v <= hi
 
 
 class Mode(enum.Enum):
@@ -127,6 +137,7 @@ class Cause(str, enum.Enum):
     SENSOR_LOST = "sensor_lost"
     SIGNAL_TIMEOUT = "signal_timeout"
     RADIO_LOST = "radio_lost"
+    HOLD_TIMEOUT = "hold_timeout"  #: a HOLD lasted failsafe.hold_timeout
     CLEARED = "cleared"  #: HOLD -> RUN
     RESTART = "restart"  #: STOP -> RUN by the operator
     START = "start"  #: STOP at start (start_mode: stop)
@@ -149,18 +160,19 @@ _RANK = {c: i for i, c in enumerate(Cause)}  # the order of the rule table
 class FailsafeConfig:
     """Section ``failsafe`` of a scenario."""
 
-    mocap_stale: float = key(0.05, "a pose older than this (s) is stale: HOLD at once (no new acceleration)", (positive, "must be > 0"))
-    mocap_timeout: float = key(0.5, "no valid pose for this long (s): STOP, wheels commanded to zero", (positive, "must be > 0"))
-    signal_timeout: float = key(1.0, "no signal sample for this long (s): HOLD until one arrives", (positive, "must be > 0"))
-    watchdog_timeout: float = key(0.2, "the control loop silent for this long (s): the watchdog stops the base", (positive, "must be > 0"))
-    geofence_margin: float = key(0.5, "STOP when the pose leaves the arena grown by this margin, m", (non_negative, "must be >= 0"))
+    mocap_stale: float = key(0.05, "a pose older than this (s) is stale: HOLD at once (no new acceleration)", (seconds(10), "must be in (0, 10] s"))
+    mocap_timeout: float = key(0.5, "no valid pose for this long (s): STOP, wheels commanded to zero", (seconds(60), "must be in (0, 60] s"))
+    signal_timeout: float = key(1.0, "no signal sample for this long (s): HOLD until one arrives", (seconds(60), "must be in (0, 60] s"))
+    watchdog_timeout: float = key(0.2, "the control loop silent for this long (s): the watchdog stops the base", (seconds(10), "must be in (0, 10] s"))
+    geofence_margin: float = key(0.5, "STOP when the pose leaves the arena grown by this margin, m", (lambda v: 0 <= v <= 100, "must be in [0, 100] m"))
     start_mode: Literal["run", "stop"] = key("run", "'run', or 'stop': wait for the operator's restart before moving")
-    base_timeout: float = key(0.5, "no feedback from the base for this long (s), once it has reported: STOP", (positive, "must be > 0"))
+    hold_timeout: float = key(3.0, "a HOLD (u = 0: the robot keeps its velocity) that lasts this long (s) becomes a STOP; the wait for a first pose excepted", (seconds(3600), "must be in (0, 3600] s"))
+    base_timeout: float = key(0.5, "no feedback from the base for this long (s), once it has reported: STOP", (seconds(60), "must be in (0, 60] s"))
     log_error: Literal["hold", "stop", "run"] = key("hold", "when the trial log cannot be written (disk full, I/O error): 'hold', 'stop', or 'run' on unlogged")
     guard: bool = key(True, "qbot run hands the base's serial port to a guard process that stops the wheels when the run's process freezes or dies")
-    guard_timeout: float = key(0.2, "the guard stops the wheels when no set-point came for this long (s) while they move", (positive, "must be > 0"))
-    reopen_backoff: float = key(0.1, "first wait (s) before reopening a lost device; doubled after each failed try", (positive, "must be > 0"))
-    reopen_max: float = key(5.0, "longest wait (s) between two tries to reopen a lost device", (positive, "must be > 0"))
+    guard_timeout: float = key(0.2, "the guard stops the wheels when no set-point came for this long (s) while they move", (seconds(10, 0.02), "must be in [0.02, 10] s"))
+    reopen_backoff: float = key(0.1, "first wait (s) before reopening a lost device; doubled after each failed try", (seconds(60), "must be in (0, 60] s"))
+    reopen_max: float = key(5.0, "longest wait (s) between two tries to reopen a lost device", (seconds(600), "must be in (0, 600] s"))
     signal_min: float | None = key(None, "readings below this are invalid samples, not filter inputs; null: derived from the field over the arena")
     signal_max: float | None = key(None, "readings above this are invalid samples, not filter inputs; null: derived from the field over the arena")
 
@@ -327,6 +339,7 @@ class Failsafe:
         self._pose_seen = False
         self._mocap_bad_since: float | None = None
         self._stop_causes = STOP_CAUSES | ({Cause.LOG_ERROR} if self.cfg.log_error == "stop" else set())
+        self._hold_since: float | None = None
 
     @property
     def mode(self) -> Mode:
@@ -411,8 +424,16 @@ class Failsafe:
             new, why = Mode.STOP, stop[0]
         elif active:
             new, why = Mode.HOLD, active[0]
+            # u = 0 keeps the velocity: a HOLD that does not clear would cruise on blind
+            if active != (Cause.NO_POSE,):
+                if self._hold_since is None:
+                    self._hold_since = obs.t
+                if not obs.t - self._hold_since < self.cfg.hold_timeout:
+                    new, why = Mode.STOP, Cause.HOLD_TIMEOUT
         else:
             new, why = Mode.RUN, Cause.CLEARED
+        if new is not Mode.HOLD:
+            self._hold_since = None
 
         transition = None
         if new is not old:

@@ -131,6 +131,10 @@ def signal_range(sc) -> tuple[float, float]:
     margin = 10.0 * math.sqrt(max(sc.field.noise_variance, 0.0)) + 10.0
     lo = min(values) - margin if fs.signal_min is None else fs.signal_min
     hi = max(values) + margin if fs.signal_max is None else fs.signal_max
+    if not lo < hi:
+        which = "signal_min" if fs.signal_min is not None else "signal_max"
+        raise ConfigError(f"leaves no plausible reading: [{lo:g}, {hi:g}] (the unset bound is derived from the field)",
+                          source=sc.name, key=f"failsafe.{which}")
     return lo, hi
 
 
@@ -559,13 +563,13 @@ def run_robot(rc: RobotConfig, *, log_path=None, duration=None, realtime=False, 
         previous[sig] = signal.signal(sig, _interrupt)
     previous[signal.SIGUSR1] = signal.signal(signal.SIGUSR1, lambda *_: rt.restart.set())
     try:
-        rt.open()
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, stop)
         try:
+            rt.open()
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                signal.signal(sig, stop)
             rt.run(duration=duration, realtime=realtime, cpus=cpus)
         finally:
-            rt.close()
+            rt.close()  # also after an interrupt right after open(); a no-op after a failed open
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)

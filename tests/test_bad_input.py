@@ -80,6 +80,11 @@ def test_robot_file_that_is_not_utf8(emu, tmp_path, capsys):
     ("sim.dt=1e-12", "sim.dt", "must be in [1e-05, 0.1] s"),
     ("sim.dt=30", "sim.dt", "must be in [1e-05, 0.1] s"),
     ("sim.duration=1e8", "sim.duration", "at most 1e+09"),
+    ("failsafe.watchdog_timeout=0.005", "failsafe.watchdog_timeout", "at least two control periods"),
+    ("failsafe.guard_timeout=0.001", "failsafe.guard_timeout", "must be in [0.02, 10] s"),
+    ("failsafe.reopen_backoff=1e300", "failsafe.reopen_backoff", "must be in (0, 60] s"),
+    ("failsafe.watchdog_timeout=1e300", "failsafe.watchdog_timeout", "must be in (0, 10] s"),
+    ("failsafe.signal_min=1e6", "failsafe.signal_min", "leaves no plausible reading"),
 ])
 def test_scenario_values_out_of_range(emu, tmp_path, capsys, override, key, reason):
     path = robot_file(emu, tmp_path, overrides=["sim.dt=0.005", override])
@@ -92,10 +97,13 @@ def test_scenario_values_out_of_range(emu, tmp_path, capsys, override, key, reas
     ("sensor", "serial-sensor://{dev}/robot1-sensor?timeout=inf", "timeout=inf must be a number in (0, 60]"),
     ("sensor", "serial-sensor://{dev}/robot1-sensor?baud=12345", "baud=12345 must be one of"),
     ("sensor", "serial-sensor://{dev}/robot1-sensor?timout=1", "unknown option(s) timout"),
-    ("base", "kobuki://{dev}/robot1-base?rate=1000000000", "rate=1000000000 must be a number in (0, 200]"),
-    ("base", "kobuki://{dev}/robot1-base?v_max=nan", "v_max=nan must be a number in (0, 0.7]"),
-    ("base", "kobuki://{dev}/robot1-base?accel=-1", "accel=-1 must be a number in (0, 20]"),
+    ("base", "kobuki://{dev}/robot1-base?rate=1000000000", "rate=1000000000 must be a number in [5, 200]"),
+    ("base", "kobuki://{dev}/robot1-base?v_max=nan", "v_max=nan must be a number in [0.01, 0.7]"),
+    ("base", "kobuki://{dev}/robot1-base?accel=-1", "accel=-1 must be a number in [0.05, 20]"),
     ("base", "create://{dev}/robot1-base?baud=1", "baud=1 must be one of"),
+    ("base", "kobuki://?v_max=0.5", "no serial device path"),
+    ("base", "kobuki://{dev}/robot1-base?rate=0.001", "rate=0.001 must be a number in [5, 200]"),
+    ("base", "kobuki://{dev}/robot1-base?ticks_per_m=1e-300", "ticks_per_m=1e-300 must be a number in [100, 1e+06]"),
     ("mocap", "natnet://127.0.0.1?rigid_body=qbot1&timeout=inf", "timeout=inf must be a number in (0, 60]"),
     ("mocap", "natnet://127.0.0.1?rigid_body=qbot1&command_port=70000", "command_port=70000 must be a number in [1, 65535]"),
 ])
@@ -152,3 +160,13 @@ def test_sigint_while_a_device_opens(tmp_path):
         assert time.monotonic() - t0 < 3.0
         assert proc.returncode == 130 and "interrupted" in err and "Traceback" not in err
         assert own.bases[1].counters["rx_bytes"] == 0 and not own.world.commands(1)
+
+
+def test_an_existing_file_is_never_overwritten_by_a_log(emu, tmp_path, capsys):
+    victim = tmp_path / "robot1.yaml"
+    victim.write_text(emu.robot_files[1].read_text())
+    before = victim.read_bytes()
+    assert run_main(["run", str(robot_file(emu, tmp_path, name="r.yaml")), "--log", str(victim)]) == 2
+    line = one_line(capsys)
+    assert f"--log {victim}: exists" in line and "--overwrite" in line
+    assert victim.read_bytes() == before

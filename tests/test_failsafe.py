@@ -128,7 +128,7 @@ def test_config_defaults_and_validation():
     cfg = build(FailsafeConfig, {})
     assert (cfg.mocap_timeout, cfg.signal_timeout, cfg.watchdog_timeout, cfg.geofence_margin) == (0.5, 1.0, 0.2, 0.5)
     assert cfg.start_mode == "run"
-    with pytest.raises(ConfigError, match="failsafe.mocap_timeout: must be > 0"):
+    with pytest.raises(ConfigError, match=r"failsafe.mocap_timeout: must be in \(0, 60\] s"):
         build(FailsafeConfig, {"mocap_timeout": 0.0}, "failsafe", "robot.yaml")
     with pytest.raises(ConfigError, match="failsafe.mocap_stale: must be less than"):
         build(FailsafeConfig, {"mocap_stale": 0.6}, "failsafe", "robot.yaml")
@@ -565,3 +565,25 @@ def test_lost_devices_base_silence_and_log_errors_by_the_table():
     for policy, mode in (("hold", Mode.HOLD), ("stop", Mode.STOP), ("run", Mode.RUN)):
         d = Failsafe(FailsafeConfig(log_error=policy)).step(obs(1.0, log_ok=False))
         assert d.mode is mode and (d.cause is Cause.LOG_ERROR or policy == "run")
+
+
+def test_a_hold_that_does_not_clear_becomes_a_stop():
+    fs = Failsafe(FailsafeConfig(hold_timeout=2.0))
+    assert fs.step(obs(0.0)).mode is Mode.RUN
+    t = 0.0
+    while t < 1.99:  # the sensor is gone: HOLD
+        t += 0.01
+        d = fs.step(obs(t, signal_age=t + 1.0))
+        assert d.mode is Mode.HOLD and d.cause is Cause.SIGNAL_TIMEOUT
+    d = fs.step(obs(2.05, signal_age=3.05))
+    assert (d.mode, d.cause) == (Mode.STOP, Cause.HOLD_TIMEOUT)
+    # a HOLD that clears in time starts its clock again
+    fs = Failsafe(FailsafeConfig(hold_timeout=2.0))
+    for t in (0.0, 1.5):
+        fs.step(obs(t, signal_age=5.0))
+    fs.step(obs(1.6))
+    assert fs.step(obs(3.2, signal_age=5.0)).mode is Mode.HOLD
+    # waiting for the first pose is exempt: the robot is not moving under our control
+    fs = Failsafe(FailsafeConfig(hold_timeout=2.0))
+    assert fs.step(obs(10.0, pose_age=None, position=None)).mode is Mode.HOLD
+    assert fs.step(obs(30.0, pose_age=None, position=None)).mode is Mode.HOLD
