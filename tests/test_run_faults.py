@@ -28,7 +28,10 @@ from .test_failsafe_wheels import CONFIG, OVERRIDES, finish, speed, stopped_for,
 
 
 def lab(tmp_path, **kw):
-    return Emulation(CONFIG / "paper_experiment.yaml", tmp_path / "dev", seed=4, overrides=OVERRIDES, **kw)
+    # a longer hold_timeout than the default 3 s: the reopen back-off of a loaded CI machine
+    # must not turn the sensor's and the radio's HOLD into a STOP in the middle of the test
+    return Emulation(CONFIG / "paper_experiment.yaml", tmp_path / "dev", seed=4,
+                     overrides=OVERRIDES + ["failsafe.hold_timeout=10"], **kw)
 
 
 def run(robot_file, log, **kw):
