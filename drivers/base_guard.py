@@ -69,7 +69,7 @@ import sys
 import threading
 import time
 
-from qbot_runtime.config import RobotModelSection
+from qbot_runtime.config.scenario import RobotModelSection
 from qbot_runtime.device_url import DeviceURL, driver_class, parse_url
 from qbot_runtime.errors import DeviceInitError, QbotError
 from qbot_runtime.ports import Clock

@@ -62,10 +62,10 @@ from typing import Callable
 
 import serial
 
-from qbot_runtime.config import RobotModelSection
+from qbot_runtime.config.scenario import RobotModelSection
 from qbot_runtime.device_url import DeviceURL
 from qbot_runtime.errors import DeviceInitError, DeviceIOError
-from qbot_runtime.kinematics import force_torque_from_wheels
+from qbot_runtime.algorithm.kinematics import force_torque_from_wheels
 from qbot_runtime.ports import Clock, MotorBase, WheelSpeeds
 
 from .serial_link import close_serial, open_serial

@@ -3,7 +3,7 @@
 Wire format
 -----------
 Each :meth:`UdpRadio.send` is one UDP datagram whose payload is the frame exactly as given
-(a MAVLink 2 state packet in practice, see :mod:`qbot_runtime.mavlink_codec`); nothing is
+(a MAVLink 2 state packet in practice, see :mod:`qbot_runtime.comm.mavlink_codec`); nothing is
 added, so a capture can be read by MAVLink tools. Frames longer than ``max_payload``
 (84 bytes by default, one unfragmented Zigbee broadcast, so the UDP radio carries what an
 XBee could) are refused with :class:`~qbot_runtime.errors.PacketError` on send and dropped
@@ -48,7 +48,7 @@ Timing
 Both sockets are non-blocking. :meth:`send` never waits: a frame the kernel cannot take at
 once (``EAGAIN``) or cannot route is dropped and counted in ``counters.dropped`` and
 ``counters.errors``. :meth:`poll` reads what is queued, at most ``limit`` datagrams (the
-caller's budget, see :class:`~qbot_runtime.node.RobotNode`) and at most ``max_batch``, and
+caller's budget, see :class:`~qbot_runtime.runtime.node.RobotNode`) and at most ``max_batch``, and
 returns at once; no thread is needed. Receive times come from the clock passed to
 :meth:`from_url` / the constructor (``time.monotonic`` by default).
 

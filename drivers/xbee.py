@@ -18,7 +18,7 @@ rx_queue       256         received frames waiting for poll(); beyond that the o
 Wire format
 -----------
 API frames ``0x7E | length (uint16 BE) | frame data | checksum`` as described in
-:mod:`qbot_runtime.wire.xbee_frames`, escaped in API mode 2. :meth:`XBeeRadio.send` writes one broadcast:
+:mod:`qbot_runtime.comm.xbee_frames`, escaped in API mode 2. :meth:`XBeeRadio.send` writes one broadcast:
 Zigbee ``0x10`` to dest64 ``000000000000FFFF`` / dest16 ``FFFE`` (radius 0, options 0), or
 802.15.4 ``0x01`` to dest16 ``FFFF``. Every frame carries a frame id 1..255, so the module
 answers a transmit status (0x8B / 0x89) which is counted by status code. Received ``0x90``,
@@ -38,7 +38,7 @@ the driver assumes 84 (Zigbee) or 100 (802.15.4). :meth:`XBeeRadio.info` returns
 Threads
 -------
 A reader thread reads whatever the port holds (50 ms read timeout), feeds a streaming
-:class:`~qbot_runtime.wire.xbee_frames.FrameParser` and files the frames; a writer thread drains a bounded
+:class:`~qbot_runtime.comm.xbee_frames.FrameParser` and files the frames; a writer thread drains a bounded
 queue onto the line (1 s write timeout). :meth:`send` and :meth:`poll` only touch in-memory
 queues. The receive queue holds ``rx_queue`` frames; when it is full the oldest frame is
 dropped (``counters.rx_overflow``), and :meth:`poll` hands out at most ``limit`` frames a call
@@ -76,7 +76,7 @@ from qbot_runtime.device_url import DeviceURL
 from qbot_runtime.errors import DeviceInitError, DeviceIOError, DeviceTimeout, PacketError
 from qbot_runtime.ports import Radio, RadioCounters, RadioMeta
 
-from qbot_runtime.wire import xbee_frames as xf
+from qbot_runtime.comm import xbee_frames as xf
 
 _PROTOCOLS = ("zigbee", "802.15.4")
 _MODES = {"api1": 1, "api2": 2, "1": 1, "2": 2}

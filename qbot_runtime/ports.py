@@ -135,7 +135,7 @@ class Radio(_Port):
 
         A driver may take ``poll(limit=n)``: then at most ``n`` frames are returned and the
         rest stay queued in the driver, whose own bounds drop and count a flood
-        (:class:`~qbot_runtime.node.RobotNode` passes its per-tick budget)."""
+        (:class:`~qbot_runtime.runtime.node.RobotNode` passes its per-tick budget)."""
 
     @property
     @abc.abstractmethod

@@ -14,11 +14,11 @@ from .errors import ConfigError
 
 BACKENDS: dict[str, str] = {
     # the in-process simulator: run_once(scenario, seed, progress=None) -> RunResult
-    "sim.run_once": "sim_backend.world:run_once",
+    "sim.run_once": "sim_backend.inprocess.world:run_once",
     # threads of the in-process simulator's runs made by this thread: set_default_threads(n)
-    "sim.set_default_threads": "sim_backend.batch_world:set_default_threads",
+    "sim.set_default_threads": "sim_backend.batch.batch_world:set_default_threads",
     # every emulated device of a team: Emulation(scenario_path, out_dir, ...)
-    "sim.emulation": "sim_backend.emulate:Emulation",
+    "sim.emulation": "sim_backend.emulators.emulate:Emulation",
     # a motor base behind its guard process: GuardedBase.from_url(url, robot_model, clock, timeout=...)
     "base.guard": "drivers.base_guard:GuardedBase",
 }

@@ -12,8 +12,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from qbot_runtime.config import RobotModelSection
-from qbot_runtime.kinematics import body_velocity, force_torque_from_wheels, hand_position, hand_velocity
+from qbot_runtime.config.scenario import RobotModelSection
+from qbot_runtime.algorithm.kinematics import body_velocity, force_torque_from_wheels, hand_position, hand_velocity
 
 
 @dataclass

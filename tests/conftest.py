@@ -2,7 +2,7 @@ from pathlib import Path
 
 import pytest
 
-from qbot_runtime.config import load_scenario
+from qbot_runtime.config.scenario import load_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / "config"

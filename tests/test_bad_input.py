@@ -16,11 +16,11 @@ import time
 import pytest
 import yaml
 
-from qbot_runtime.cli import main
-from qbot_runtime.config import load_scenario
+from qbot_runtime.tools.cli import main
+from qbot_runtime.config.scenario import load_scenario
 from qbot_runtime.errors import ConfigError
-from qbot_runtime.limits import check_memory
-from sim_backend.emulate import Emulation
+from qbot_runtime.config.limits import check_memory
+from sim_backend.emulators.emulate import Emulation
 
 from .conftest import CONFIG
 
@@ -147,7 +147,7 @@ def test_sigint_while_a_device_opens(tmp_path):
     with Emulation(CONFIG / "paper_experiment.yaml", tmp_path / "dev", seed=5,
                    overrides=["sim.dt=0.005", "particle_filter.particles=500"]) as own:
         path = robot_file(own, tmp_path, device_mocap="natnet://127.0.0.2?rigid_body=qbot1&command_port=1&timeout=30")
-        proc = subprocess.Popen([sys.executable, "-m", "qbot_runtime.cli", "run", str(path), "--no-log", "--quiet"],
+        proc = subprocess.Popen([sys.executable, "-m", "qbot_runtime.tools.cli", "run", str(path), "--no-log", "--quiet"],
                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         deadline = time.monotonic() + 20
         while own.xbees[1].counters.frames_in == 0 and time.monotonic() < deadline:

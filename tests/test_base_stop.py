@@ -4,7 +4,7 @@ that goes silent or dies.
 
 Each base driver runs against its byte-level emulator over a pty, in this process or
 behind the guard process; the emulator's wheels
-obey the set-points 50 ms late (:class:`sim_backend.realtime.LaggingWheels`), the way a
+obey the set-points 50 ms late (:class:`sim_backend.emulators.realtime.LaggingWheels`), the way a
 real motor controller lags, and feed the encoders the driver reads back."""
 
 from __future__ import annotations
@@ -14,11 +14,11 @@ import time
 import pytest
 
 from drivers.base_guard import GuardedBase
-from qbot_runtime.config import RobotModelSection
+from qbot_runtime.config.scenario import RobotModelSection
 from qbot_runtime.device_url import open_device, parse_url
-from sim_backend.create_emulator import CreateEmulator
-from sim_backend.kobuki_emulator import KobukiEmulator
-from sim_backend.realtime import LaggingWheels
+from sim_backend.emulators.create_emulator import CreateEmulator
+from sim_backend.emulators.kobuki_emulator import KobukiEmulator
+from sim_backend.emulators.realtime import LaggingWheels
 
 MODEL = RobotModelSection()
 BASES = {
@@ -165,7 +165,7 @@ def test_the_guard_stops_the_wheels_when_its_client_is_killed(tmp_path):
         code = f"""
 import time
 from drivers.base_guard import GuardedBase
-from qbot_runtime.config import RobotModelSection
+from qbot_runtime.config.scenario import RobotModelSection
 from qbot_runtime.device_url import parse_url
 base = GuardedBase.from_url(parse_url("kobuki://{emu.port}?v_max=0.5"), RobotModelSection(), timeout=5.0)
 print(base.link.proc.pid, flush=True)

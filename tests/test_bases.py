@@ -16,11 +16,11 @@ from drivers.base_model import BaseLimits, RateLimiter, WheelSetpointModel, clam
 from drivers.create import CreateStreamParser, drive_direct, stream_frame, stream_request, REQUESTED_IDS
 from drivers.kobuki import (KobukiPacketParser, base_control, packet, speed_radius,
                             wheels_from_speed_radius)
-from qbot_runtime.config import RobotModelSection
+from qbot_runtime.config.scenario import RobotModelSection
 from qbot_runtime.device_url import open_device
 from qbot_runtime.errors import DeviceInitError
-from sim_backend.create_emulator import FULL, OFF, PASSIVE, SAFE, CreateEmulator
-from sim_backend.kobuki_emulator import KobukiEmulator, firmware_wheel_speeds
+from sim_backend.emulators.create_emulator import FULL, OFF, PASSIVE, SAFE, CreateEmulator
+from sim_backend.emulators.kobuki_emulator import KobukiEmulator, firmware_wheel_speeds
 
 MODEL = RobotModelSection()
 WAIT = 5.0  # generous deadline for anything that crosses a pty

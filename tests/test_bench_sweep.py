@@ -17,10 +17,10 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from qbot_runtime.bench import (BenchPlan, SilCase, format_bench, format_sil_table, plan_from_options,
+from qbot_runtime.tools.bench import (BenchPlan, SilCase, format_bench, format_sil_table, plan_from_options,
                                 run_benchmarks)
 from qbot_runtime.errors import ConfigError
-from qbot_runtime.sweep import (RESULTS_FILE, format_sweep, load_results, parse_grid, rows_to_data,
+from qbot_runtime.tools.sweep import (RESULTS_FILE, format_sweep, load_results, parse_grid, rows_to_data,
                                 run_sweep, split_values)
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -70,7 +70,7 @@ def _check_bench_doc(doc: dict, pf_sizes, robot_counts):
 def test_quick_benchmarks_as_plain_python_give_every_key(tmp_path):
     out = tmp_path / "bench.json"
     plots = tmp_path / "plots"
-    cmd = [sys.executable, "-m", "qbot_runtime.bench", "--quick", "--json", str(out), "--plot", str(plots),
+    cmd = [sys.executable, "-m", "qbot_runtime.tools.bench", "--quick", "--json", str(out), "--plot", str(plots),
            *[a for s in TINY_SIZES for a in ("--sizes", s)]]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr

@@ -6,7 +6,7 @@ import sys
 
 import pytest
 
-from qbot_runtime.cli import main
+from qbot_runtime.tools.cli import main
 
 from .conftest import CONFIG
 
@@ -60,7 +60,7 @@ def test_bad_input_one_message_nonzero_exit(args, needle, capsys):
 def test_malformed_config_via_the_installed_command(tmp_path):
     bad = tmp_path / "bad.yaml"
     bad.write_text("name: x\nsource: [1, 1\n")
-    proc = subprocess.run([sys.executable, "-m", "qbot_runtime.cli", "sim", str(bad)],
+    proc = subprocess.run([sys.executable, "-m", "qbot_runtime.tools.cli", "sim", str(bad)],
                           capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2
     assert "not valid YAML" in proc.stderr and "Traceback" not in proc.stderr

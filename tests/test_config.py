@@ -4,9 +4,9 @@ import textwrap
 
 import pytest
 
-from qbot_runtime.config import Scenario, load_scenario
+from qbot_runtime.config.scenario import Scenario, load_scenario
 from qbot_runtime.errors import ConfigError
-from qbot_runtime.schema import describe
+from qbot_runtime.config.schema import describe
 
 from .conftest import CONFIG
 

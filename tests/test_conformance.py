@@ -22,12 +22,12 @@ import time
 import numpy as np
 import pytest
 
-from qbot_runtime.config import MocapSection, RobotModelSection
+from qbot_runtime.config.scenario import MocapSection, RobotModelSection
 from qbot_runtime.device_url import open_device
 from qbot_runtime.errors import PacketError
 from qbot_runtime.ports import PoseSample, SignalSample, WheelSpeeds
-from qbot_runtime.signal_model import SignalModel
-from sim_backend.devices import SimClock, SimMocap, SimMotorBase, SimRadioChannel, SimSignalSensor
+from qbot_runtime.algorithm.signal_model import SignalModel
+from sim_backend.inprocess.devices import SimClock, SimMocap, SimMotorBase, SimRadioChannel, SimSignalSensor
 from sim_backend.dynamics import QbotBody
 
 P = RobotModelSection()
@@ -80,7 +80,7 @@ class UdpRadioRig:
 
 class XBeeRadioRig:
     def __init__(self):
-        from sim_backend.xbee_emulator import XBeeAir, XBeeModuleEmulator
+        from sim_backend.emulators.xbee_emulator import XBeeAir, XBeeModuleEmulator
 
         self.air = XBeeAir(np.random.default_rng(0), range_m=5.0)
         self.mods = [XBeeModuleEmulator(self.air, lambda: (0.0, 0.0), 0x0013A20040000001, node_id="a"),
@@ -179,7 +179,7 @@ class SimMocapRig:
 
 class NatNetRig:
     def __init__(self, version):
-        from sim_backend.natnet_server import NatNetServer
+        from sim_backend.emulators.natnet_server import NatNetServer
 
         self.truth = Truth()
         t = self.truth
@@ -271,7 +271,7 @@ class SimSensorRig:
 
 class SerialSensorRig:
     def __init__(self):
-        from sim_backend.signal_emulator import SignalModuleEmulator
+        from sim_backend.emulators.signal_emulator import SignalModuleEmulator
 
         self.value = -70.0
         self.emu = SignalModuleEmulator(lambda: self.value, rate_hz=200.0)
@@ -354,8 +354,8 @@ class SimBaseRig:
 
 class SerialBaseRig:
     def __init__(self, kind):
-        from sim_backend.create_emulator import CreateEmulator
-        from sim_backend.kobuki_emulator import KobukiEmulator
+        from sim_backend.emulators.create_emulator import CreateEmulator
+        from sim_backend.emulators.kobuki_emulator import KobukiEmulator
 
         self.wheels = Wheels()
         guarded = kind.endswith("-guarded")

@@ -13,14 +13,14 @@ import time
 import numpy as np
 import pytest
 
-from qbot_runtime.cli import main
+from qbot_runtime.tools.cli import main
 from qbot_runtime.device_url import open_device
-from qbot_runtime.mavlink_codec import MavlinkCodec, load_key
-from qbot_runtime.node import RobotNode
-from qbot_runtime.preflight import run_preflight
-from qbot_runtime.robot import RobotCore
-from qbot_runtime.robot_config import load_robot_config
-from sim_backend.emulate import Emulation
+from qbot_runtime.comm.mavlink_codec import MavlinkCodec, load_key
+from qbot_runtime.runtime.node import RobotNode
+from qbot_runtime.tools.preflight import run_preflight
+from qbot_runtime.algorithm.robot import RobotCore
+from qbot_runtime.config.robot_file import load_robot_config
+from sim_backend.emulators.emulate import Emulation
 
 from .conftest import CONFIG
 
@@ -187,7 +187,7 @@ def test_qbot_emulate_prints_ready_and_stops_on_sigint(tmp_path):
     import subprocess
     import sys
 
-    proc = subprocess.Popen([sys.executable, "-m", "qbot_runtime.cli", "emulate", str(CONFIG / "paper_case1.yaml"),
+    proc = subprocess.Popen([sys.executable, "-m", "qbot_runtime.tools.cli", "emulate", str(CONFIG / "paper_case1.yaml"),
                              "--out", str(tmp_path), "--base", "create", "--set", "particle_filter.particles=100"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:

@@ -14,9 +14,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from qbot_runtime.clocks import FakeClock
+from qbot_runtime.runtime.clocks import FakeClock
 from qbot_runtime.errors import ConfigError
-from qbot_runtime.failsafe import (
+from qbot_runtime.runtime.failsafe import (
     Cause,
     Failsafe,
     FailsafeConfig,
@@ -27,9 +27,9 @@ from qbot_runtime.failsafe import (
     all_finite,
     command_for,
 )
-from qbot_runtime.loop import FixedRateLoop
+from qbot_runtime.runtime.loop import FixedRateLoop
 from qbot_runtime.ports import MotorBase
-from qbot_runtime.schema import build
+from qbot_runtime.config.schema import build
 
 ARENA = (0.0, 30.0, 0.0, 30.0)
 DT = 0.001

@@ -27,8 +27,8 @@ from pathlib import Path
 
 import pytest
 
-from qbot_runtime.log_reader import open_log
-from sim_backend.emulate import Emulation
+from qbot_runtime.logs.log_reader import open_log
+from sim_backend.emulators.emulate import Emulation
 
 CONFIG = Path(__file__).resolve().parents[1] / "config"
 OVERRIDES = ["sim.dt=0.002", "particle_filter.particles=1000", "arena.x_max=20", "arena.y_max=20",
@@ -41,7 +41,7 @@ def lab(tmp_path):
 
 
 def start_robot(emu, log: Path) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "qbot_runtime.cli", "run", str(emu.robot_files[1]),
+    return subprocess.Popen([sys.executable, "-m", "qbot_runtime.tools.cli", "run", str(emu.robot_files[1]),
                              "--log", str(log), "--quiet"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
@@ -182,7 +182,7 @@ def test_a_freeze_shorter_than_the_stall_limit_that_the_guard_catches_still_stop
         doc["overrides"] = list(doc.get("overrides", [])) + ["failsafe.guard_timeout=0.05"]
         robot = emu.robot_files[1].with_name("robot1-shortguard.yaml")
         robot.write_text(yaml.safe_dump(doc))
-        proc = subprocess.Popen([sys.executable, "-m", "qbot_runtime.cli", "run", str(robot), "--log", str(log),
+        proc = subprocess.Popen([sys.executable, "-m", "qbot_runtime.tools.cli", "run", str(robot), "--log", str(log),
                                  "--quiet"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         try:
             for _ in range(3):
@@ -230,8 +230,8 @@ def test_a_non_finite_command_stops_the_wheels(tmp_path):
     """The controller yields a NaN torque (a bug, not a device): STOP non_finite, zero held."""
     import threading
 
-    from qbot_runtime.robot_config import load_robot_config
-    from qbot_runtime.runtime import RobotRuntime
+    from qbot_runtime.config.robot_file import load_robot_config
+    from qbot_runtime.runtime.robot_runtime import RobotRuntime
 
     with lab(tmp_path) as emu:
         rt = RobotRuntime(load_robot_config(emu.robot_files[1]), log_path=tmp_path / "r1.mcap", status=False)

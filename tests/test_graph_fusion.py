@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from qbot_runtime.fusion import fuse, fuse_all
-from qbot_runtime.graph import adjacency_by_range, laplacian, leader_matrix, spectral_norm
+from qbot_runtime.algorithm.fusion import fuse, fuse_all
+from qbot_runtime.algorithm.graph import adjacency_by_range, laplacian, leader_matrix, spectral_norm
 
 
 def test_laplacian_of_a_path_hand_computed():

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from hypothesis import given, strategies as st
 
-from qbot_runtime.config import RobotModelSection
-from qbot_runtime.kinematics import (body_from_wheel_speeds, body_velocity, centre_from_hand, force_torque,
+from qbot_runtime.config.scenario import RobotModelSection
+from qbot_runtime.algorithm.kinematics import (body_from_wheel_speeds, body_velocity, centre_from_hand, force_torque,
                                      force_torque_from_wheels, hand_position, hand_velocity, wheel_speeds,
                                      wheel_torques)
 from sim_backend.dynamics import QbotBody

@@ -14,13 +14,13 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from qbot_runtime.errors import ConfigError, PacketError
-from qbot_runtime.mavlink_codec import (
+from qbot_runtime.comm.mavlink_codec import (
     DIALECT_XML, MSG_ID, SIGNING_EPOCH, BadSignature, ConflictingSender, MalformedPacket, MavlinkCodec,
     OwnIdPacket, ReplayedPacket, StalePacket, UnknownSender, UnsignedPacket, default_cache_dir, load_dialect,
     load_key,
 )
-from qbot_runtime.neighbour_table import NeighbourTable
-from qbot_runtime.packets import StateMessage
+from qbot_runtime.comm.neighbour_table import NeighbourTable
+from qbot_runtime.comm.packets import StateMessage
 
 KEY = hashlib.sha256(b"qbot lab key").digest()
 OTHER_KEY = hashlib.sha256(b"not the lab key").digest()
@@ -532,7 +532,7 @@ def test_generated_once_into_a_hashed_directory(tmp_path):
     assert mod.MAVLINK_MSG_ID_QBOT_STATE == MSG_ID
     # a damaged entry is regenerated
     (entry / "qbot.py").write_text("raise RuntimeError('damaged')\n")
-    from qbot_runtime import mavlink_codec
+    from qbot_runtime.comm import mavlink_codec
 
     mavlink_codec._load_cached.cache_clear()  # as a new process would
     mod2 = load_dialect(cache_dir=tmp_path)
@@ -556,8 +556,8 @@ def test_bad_dialect_is_a_config_error(tmp_path):
 
 def test_processes_generating_at_once(tmp_path):
     cache = tmp_path / "shared"
-    code = ("import sys; from qbot_runtime.mavlink_codec import MavlinkCodec;"
-            "from qbot_runtime.packets import StateMessage as S;"
+    code = ("import sys; from qbot_runtime.comm.mavlink_codec import MavlinkCodec;"
+            "from qbot_runtime.comm.packets import StateMessage as S;"
             "c = MavlinkCodec(1, key=None);"
             "sys.stdout.write(c.encode(S(1, 1.0, (1.0, 2.0), (0.0, 0.0), (3.0, 4.0), 1, 0)).hex())")
     env = {**os.environ, "QBOT_RUNTIME_CACHE_DIR": str(cache)}

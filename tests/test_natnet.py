@@ -16,7 +16,7 @@ from drivers import natnet_protocol as nn
 from drivers.natnet import NatNetMocap, planar_pose
 from qbot_runtime.device_url import open_device, parse_url
 from qbot_runtime.errors import DeviceInitError, PacketError
-from sim_backend.natnet_server import NatNetServer, planar_to_motive
+from sim_backend.emulators.natnet_server import NatNetServer, planar_to_motive
 
 S45 = math.sqrt(0.5)
 WAIT = 5.0  # generous deadline for bytes on a loaded machine, s

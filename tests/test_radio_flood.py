@@ -3,7 +3,7 @@ is dropped and counted, nothing of the flood is accepted, and real neighbours st
 
 Loopback only (127.0.0.1); the flood comes from a separate process. Nothing here asserts a
 time: that the loop keeps its rate under a flood is shown by
-``python -m qbot_runtime.bench_loop --flood forged|random``.
+``python -m qbot_runtime.tools.bench_loop --flood forged|random``.
 """
 
 from __future__ import annotations
@@ -18,14 +18,14 @@ import time
 
 import pytest
 
-from qbot_runtime.failsafe import Mode
-from qbot_runtime.mavlink_codec import MavlinkCodec, load_key
-from qbot_runtime.node import RobotNode
-from qbot_runtime.packets import StateMessage
+from qbot_runtime.runtime.failsafe import Mode
+from qbot_runtime.comm.mavlink_codec import MavlinkCodec, load_key
+from qbot_runtime.runtime.node import RobotNode
+from qbot_runtime.comm.packets import StateMessage
 from qbot_runtime.ports import Radio, RadioCounters, RadioMeta
-from qbot_runtime.robot_config import dump_robot_file, load_robot_config
-from qbot_runtime.runtime import RobotRuntime
-from sim_backend.world import SIM_SIGNING_START, World
+from qbot_runtime.config.robot_file import dump_robot_file, load_robot_config
+from qbot_runtime.runtime.robot_runtime import RobotRuntime
+from sim_backend.inprocess.world import SIM_SIGNING_START, World
 
 from .conftest import CONFIG, short_case1
 from .test_udp_radio import free_port
@@ -111,8 +111,8 @@ def test_from_a_radio_without_a_limit_the_frames_beyond_the_budget_are_dropped_a
 FLOODER = r"""
 import json, socket, sys, time
 import numpy as np
-from qbot_runtime.mavlink_codec import MavlinkCodec
-from qbot_runtime.packets import StateMessage
+from qbot_runtime.comm.mavlink_codec import MavlinkCodec
+from qbot_runtime.comm.packets import StateMessage
 
 port, peer_port, key, seconds, x, y = int(sys.argv[1]), int(sys.argv[2]), bytes.fromhex(sys.argv[3]), \
     float(sys.argv[4]), float(sys.argv[5]), float(sys.argv[6])
@@ -153,7 +153,7 @@ print(json.dumps({"sent": sent, "legit_sent": legit_sent}), flush=True)
 
 @pytest.fixture
 def emulation(tmp_path):
-    from sim_backend.emulate import Emulation
+    from sim_backend.emulators.emulate import Emulation
 
     with Emulation(CONFIG / "paper_experiment.yaml", tmp_path / "dev", seed=3,
                    overrides=["sim.dt=0.002", "particle_filter.particles=1000"]) as emu:

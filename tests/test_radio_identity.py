@@ -12,15 +12,15 @@ import numpy as np
 import pytest
 
 from qbot_runtime.device_url import open_device
-from qbot_runtime.failsafe import Mode
-from qbot_runtime.loop import status_line
-from qbot_runtime.mavlink_codec import MavlinkCodec
-from qbot_runtime.node import RobotNode
-from qbot_runtime.packets import StateMessage
-from qbot_runtime.preflight import format_reports, listen, run_preflight
-from qbot_runtime.robot_config import load_robot_config
-from sim_backend.world import World
-from sim_backend.xbee_emulator import XBeeAir, XBeeModuleEmulator
+from qbot_runtime.runtime.failsafe import Mode
+from qbot_runtime.runtime.loop import status_line
+from qbot_runtime.comm.mavlink_codec import MavlinkCodec
+from qbot_runtime.runtime.node import RobotNode
+from qbot_runtime.comm.packets import StateMessage
+from qbot_runtime.tools.preflight import format_reports, listen, run_preflight
+from qbot_runtime.config.robot_file import load_robot_config
+from sim_backend.inprocess.world import World
+from sim_backend.emulators.xbee_emulator import XBeeAir, XBeeModuleEmulator
 
 from .conftest import CONFIG, short_case1
 from .test_udp_radio import group  # noqa: F401 - the multicast URL fixture
@@ -230,7 +230,7 @@ def test_listen_reports_senders_and_fails_on_two_sources_the_own_id_and_a_far_cl
 
 
 def test_preflight_fails_when_two_robots_share_an_id_on_the_emulated_air(tmp_path):
-    from sim_backend.emulate import Emulation
+    from sim_backend.emulators.emulate import Emulation
 
     with Emulation(CONFIG / "paper_experiment.yaml", tmp_path / "dev", seed=4,
                    overrides=["particle_filter.particles=500"]) as emu:

@@ -1,4 +1,4 @@
-"""qbot_runtime.reopen: a failed device is closed, reopened with back-off, and reported."""
+"""qbot_runtime.runtime.reopen: a failed device is closed, reopened with back-off, and reported."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import pytest
 
 from qbot_runtime.errors import DeviceInitError, DeviceIOError
 from qbot_runtime.ports import RadioMeta
-from qbot_runtime.reopen import wrap
+from qbot_runtime.runtime.reopen import wrap
 
 
 class Sensor:

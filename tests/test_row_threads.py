@@ -8,8 +8,8 @@ import numba
 import numpy as np
 import pytest
 
-from sim_backend.batch_world import run_batch
-from sim_backend.row_threads import RowThreads, claim, finish, row_done
+from sim_backend.batch.batch_world import run_batch
+from sim_backend.batch.row_threads import RowThreads, claim, finish, row_done
 
 from .conftest import short_case1
 
@@ -106,7 +106,7 @@ def test_a_sleeping_helper_is_always_counted_so_a_post_wakes_it():
     its Event must be counted in ASLEEP, or posts stop waking it and its share is lost for
     as long as ticks keep coming (found with 3 threads: a shared flag was cleared by the
     other helper)."""
-    from sim_backend.row_threads import ASLEEP
+    from sim_backend.batch.row_threads import ASLEEP
 
     rng = np.random.default_rng(0)
     hits, who, tick = np.zeros(48, np.int64), np.full(48, -1), np.zeros(1)

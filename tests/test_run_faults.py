@@ -20,9 +20,9 @@ from pathlib import Path
 
 import yaml
 
-from qbot_runtime.log_reader import open_log
-from qbot_runtime.replay import replay
-from sim_backend.emulate import Emulation
+from qbot_runtime.logs.log_reader import open_log
+from qbot_runtime.tools.replay import replay
+from sim_backend.emulators.emulate import Emulation
 
 from .test_failsafe_wheels import CONFIG, OVERRIDES, finish, speed, stopped_for, wait, zero_since
 
@@ -35,7 +35,7 @@ def lab(tmp_path, **kw):
 
 
 def run(robot_file, log, **kw):
-    return subprocess.Popen([sys.executable, "-m", "qbot_runtime.cli", "run", str(robot_file), "--log", str(log),
+    return subprocess.Popen([sys.executable, "-m", "qbot_runtime.tools.cli", "run", str(robot_file), "--log", str(log),
                              "--quiet"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw)
 
 
@@ -169,9 +169,9 @@ def test_two_senders_with_one_id_are_loud_and_a_replay_is_refused(tmp_path):
     """Robot 1 runs; on its air two radios both send as robot 2 (signed with the team key),
     then a capture of robot 3 recorded before robot 1 started is replayed."""
     from qbot_runtime.device_url import open_device
-    from qbot_runtime.mavlink_codec import MavlinkCodec, load_key
-    from qbot_runtime.packets import StateMessage
-    from sim_backend.xbee_emulator import XBeeModuleEmulator
+    from qbot_runtime.comm.mavlink_codec import MavlinkCodec, load_key
+    from qbot_runtime.comm.packets import StateMessage
+    from sim_backend.emulators.xbee_emulator import XBeeModuleEmulator
 
     log = tmp_path / "r1.mcap"
     with lab(tmp_path) as emu:

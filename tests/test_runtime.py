@@ -10,16 +10,16 @@ import time
 import numpy as np
 import pytest
 
-from qbot_runtime.cli import main
-from qbot_runtime.failsafe import Mode, Watchdog
-from qbot_runtime.log_reader import log_info, open_log
-from qbot_runtime.loop import FixedRateLoop
-from qbot_runtime.clocks import MonotonicClock
+from qbot_runtime.tools.cli import main
+from qbot_runtime.runtime.failsafe import Mode, Watchdog
+from qbot_runtime.logs.log_reader import log_info, open_log
+from qbot_runtime.runtime.loop import FixedRateLoop
+from qbot_runtime.runtime.clocks import MonotonicClock
 from qbot_runtime.ports import PoseSample
-from qbot_runtime.replay import replay
-from qbot_runtime.robot import RobotCore
-from qbot_runtime.runtime import Supervisor
-from sim_backend.world import World
+from qbot_runtime.tools.replay import replay
+from qbot_runtime.algorithm.robot import RobotCore
+from qbot_runtime.runtime.robot_runtime import Supervisor
+from sim_backend.inprocess.world import World
 
 from .conftest import CONFIG, short_case1
 
@@ -175,7 +175,7 @@ def test_a_blocked_loop_thread_is_stopped_by_the_watchdog():
 
 def test_simulated_log_replays_with_no_difference(tmp_path):
     sc = short_case1("sim.duration=1.0")
-    from sim_backend.world import run_once
+    from sim_backend.inprocess.world import run_once
 
     run_once(sc, 4, log_dir=tmp_path)
     for rid in (1, 2, 3):
@@ -188,12 +188,12 @@ def test_simulated_log_replays_with_no_difference(tmp_path):
 def test_replay_finds_a_difference(tmp_path):
     """Replaying robot 1's inputs into a robot with a different seed must differ somewhere."""
     sc = short_case1("sim.duration=0.5")
-    from sim_backend.world import run_once
+    from sim_backend.inprocess.world import run_once
 
     run_once(sc, 2, log_dir=tmp_path)
     lf = open_log(tmp_path / "robot1.mcap")
-    from qbot_runtime.replay import load_from_log
-    from qbot_runtime.runtime_log import tick_input
+    from qbot_runtime.tools.replay import load_from_log
+    from qbot_runtime.logs.channels import tick_input
 
     scn, rid, _ = load_from_log(lf)
     core = RobotCore(scn, rid, np.random.default_rng(999))  # not the recorded generator
@@ -227,7 +227,7 @@ def test_qbot_run_refuses_bad_input_before_opening(tmp_path, capsys):
 
 @pytest.fixture(scope="module")
 def sil_trial(tmp_path_factory):
-    from qbot_runtime.sil import run_sil
+    from qbot_runtime.tools.sil import run_sil
 
     out = tmp_path_factory.mktemp("sil")
     killed = {}
@@ -280,12 +280,12 @@ def test_sigterm_stops_the_base_flushes_the_log_and_closes(tmp_path):
     import subprocess
     import sys
 
-    from sim_backend.emulate import Emulation
+    from sim_backend.emulators.emulate import Emulation
 
     with Emulation(CONFIG / "paper_experiment.yaml", tmp_path / "dev", seed=2,
                    overrides=["sim.dt=0.005", "particle_filter.particles=1000"]) as emu:
         log = tmp_path / "r1.mcap"
-        proc = subprocess.Popen([sys.executable, "-m", "qbot_runtime.cli", "run", str(emu.robot_files[1]),
+        proc = subprocess.Popen([sys.executable, "-m", "qbot_runtime.tools.cli", "run", str(emu.robot_files[1]),
                                  "--log", str(log), "--quiet"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         try:
             deadline = time.monotonic() + 30
@@ -344,7 +344,7 @@ def test_report_separates_runs_of_one_scenario_with_other_settings(tmp_path, cap
 def test_quiet_gc_freezes_the_heap_for_the_loop_and_puts_the_collector_back(monkeypatch):
     import gc
 
-    from qbot_runtime.runtime import quiet_gc
+    from qbot_runtime.runtime.robot_runtime import quiet_gc
 
     monkeypatch.delenv("QBOT_GC_DEFAULT", raising=False)
     before = gc.get_threshold()

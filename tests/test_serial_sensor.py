@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 from drivers.serial_sensor import LINE, ModuleSignalSample, SensorLineParser
 from qbot_runtime.device_url import open_device
 from qbot_runtime.errors import DeviceInitError
-from sim_backend.signal_emulator import SignalModuleEmulator
+from sim_backend.emulators.signal_emulator import SignalModuleEmulator
 
 WAIT = 5.0
 

@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from qbot_runtime.config import ArenaSection, ParticleFilterSection
-from qbot_runtime.particle_filter import ParticleFilter, paper_update
-from qbot_runtime.resampling import RESAMPLERS, effective_sample_size, multinomial, stratified, systematic
-from qbot_runtime.signal_model import SignalModel
+from qbot_runtime.config.scenario import ArenaSection, ParticleFilterSection
+from qbot_runtime.algorithm.particle_filter import ParticleFilter, paper_update
+from qbot_runtime.algorithm.resampling import RESAMPLERS, effective_sample_size, multinomial, stratified, systematic
+from qbot_runtime.algorithm.signal_model import SignalModel
 
 ARENA = ArenaSection()
 
@@ -173,8 +173,8 @@ def test_a_nan_particle_makes_the_update_degenerate_in_both_kernels():
 def test_fused_systematic_resampling_is_systematic_then_gather(n):
     """Indexes and gather in one compiled pass: the same cloud, extent and draw as
     resampling.systematic followed by a gather."""
-    from qbot_runtime.pf_kernels import gather, resample_systematic
-    from qbot_runtime.resampling import systematic
+    from qbot_runtime.algorithm.pf_kernels import gather, resample_systematic
+    from qbot_runtime.algorithm.resampling import systematic
 
     for seed in range(10):
         rng = np.random.default_rng(seed)

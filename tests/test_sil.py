@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from sim_backend.world import World, run_once
+from sim_backend.inprocess.world import World, run_once
 
 from .conftest import short_case1
 

@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 
-from qbot_runtime.config import MocapSection, RobotModelSection
+from qbot_runtime.config.scenario import MocapSection, RobotModelSection
 from qbot_runtime.errors import PacketError
-from qbot_runtime.signal_model import SignalModel
-from sim_backend.devices import SimClock, SimMocap, SimMotorBase, SimRadioChannel, SimSignalSensor
+from qbot_runtime.algorithm.signal_model import SignalModel
+from sim_backend.inprocess.devices import SimClock, SimMocap, SimMotorBase, SimRadioChannel, SimSignalSensor
 from sim_backend.dynamics import QbotBody
 
 P = RobotModelSection()

@@ -6,12 +6,12 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from qbot_runtime.config import EstimatorSection, RobotModelSection
-from qbot_runtime.kinematics import wheel_speeds
-from qbot_runtime.packets import StateMessage
+from qbot_runtime.config.scenario import EstimatorSection, RobotModelSection
+from qbot_runtime.algorithm.kinematics import wheel_speeds
+from qbot_runtime.comm.packets import StateMessage
 from qbot_runtime.ports import PoseSample, SignalSample, WheelSpeeds
-from qbot_runtime.robot import RobotCore, TickInput
-from qbot_runtime.state_estimator import DirectEstimator, KalmanEstimator
+from qbot_runtime.algorithm.robot import RobotCore, TickInput
+from qbot_runtime.algorithm.state_estimator import DirectEstimator, KalmanEstimator
 
 from .conftest import short_case1
 

@@ -22,8 +22,8 @@ from hypothesis import strategies as st
 from mcap.reader import make_reader
 
 from qbot_runtime.errors import ConfigError, QbotError
-from qbot_runtime.log_reader import export, format_export, format_info, log_info, open_log
-from qbot_runtime.trial_log import TrialLog, encode_message
+from qbot_runtime.logs.log_reader import export, format_export, format_info, log_info, open_log
+from qbot_runtime.logs.trial_log import TrialLog, encode_message
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -238,7 +238,7 @@ def test_chunks_are_closed_by_time_while_messages_arrive(tmp_path):
 
 CHILD = r"""
 import sys, time
-from qbot_runtime.trial_log import TrialLog
+from qbot_runtime.logs.trial_log import TrialLog
 log = TrialLog(sys.argv[1], flush_interval=0.2,
                metadata={"config": {"robot": "id: 1\n"}})
 start = time.monotonic()
@@ -464,8 +464,8 @@ def test_parquet_without_pyarrow_says_which_extra_to_install(tmp_path, monkeypat
 def test_tlog_export_round_trips_bytes_and_times_and_pymavlink_reads_it(tmp_path):
     from pymavlink import mavutil
 
-    from qbot_runtime.mavlink_codec import MavlinkCodec
-    from qbot_runtime.packets import StateMessage
+    from qbot_runtime.comm.mavlink_codec import MavlinkCodec
+    from qbot_runtime.comm.packets import StateMessage
 
     key = bytes(range(32))
     tx = MavlinkCodec(2, key=key)

@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 from hypothesis import given, strategies as st
 
-from qbot_runtime.config import TriggerSection
-from qbot_runtime.consensus import consensus_control, formation_errors
-from qbot_runtime.event_trigger import EventTrigger, communication_frequency, trigger_function
-from qbot_runtime.leader import VirtualLeader
+from qbot_runtime.config.scenario import TriggerSection
+from qbot_runtime.algorithm.consensus import consensus_control, formation_errors
+from qbot_runtime.algorithm.event_trigger import EventTrigger, communication_frequency, trigger_function
+from qbot_runtime.algorithm.leader import VirtualLeader
 
 Z = (0.0, 0.0)
 

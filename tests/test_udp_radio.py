@@ -12,9 +12,9 @@ import pytest
 from drivers.udp_radio import UdpRadio
 from qbot_runtime.device_url import open_device, parse_url
 from qbot_runtime.errors import DeviceInitError, DeviceIOError, PacketError
-from qbot_runtime.mavlink_codec import MavlinkCodec, load_dialect
-from qbot_runtime.neighbour_table import NeighbourTable
-from qbot_runtime.packets import StateMessage
+from qbot_runtime.comm.mavlink_codec import MavlinkCodec, load_dialect
+from qbot_runtime.comm.neighbour_table import NeighbourTable
+from qbot_runtime.comm.packets import StateMessage
 from qbot_runtime.ports import Radio, RadioMeta
 
 KEY = hashlib.sha256(b"udp radio test key").digest()

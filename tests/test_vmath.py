@@ -6,7 +6,7 @@ import numba
 import numpy as np
 import pytest
 
-from qbot_runtime.vmath import exp_weight, generator_addresses, next_double, vlog
+from qbot_runtime.algorithm.vmath import exp_weight, generator_addresses, next_double, vlog
 
 _FLAGS = dict(error_model="numpy", fastmath={"contract"})  # the particle filter's flags
 
@@ -97,7 +97,7 @@ def test_a_cached_kernel_is_compiled_again_when_a_module_it_inlines_changes(tmp_
     (pkg / "kern.py").write_text(textwrap.dedent("""
         from pathlib import Path
         import numba
-        from qbot_runtime.jit_cache import bind_to_inlined
+        from qbot_runtime.algorithm.jit_cache import bind_to_inlined
         from . import dep
 
         @numba.njit(cache=True)

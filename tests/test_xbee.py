@@ -10,11 +10,11 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from qbot_runtime.wire import xbee_frames as xf
+from qbot_runtime.comm import xbee_frames as xf
 from drivers.xbee import ModuleNotAnswering, PayloadTooLarge, XBeeRadio
 from qbot_runtime.device_url import open_device
 from qbot_runtime.errors import DeviceInitError, DeviceIOError, DeviceTimeout, PacketError
-from sim_backend.xbee_emulator import XBeeAir, XBeeModuleEmulator
+from sim_backend.emulators.xbee_emulator import XBeeAir, XBeeModuleEmulator
 
 VECTOR = bytes.fromhex("7E 00 19 10 01 00 00 00 00 00 00 FF FF FF FE 00 00 48 65 6C 6C 6F 20 58 42 65 65 21 5A")
 SPECIAL = b"\x7e\x7d\x11\x13"

@@ -1,0 +1,22 @@
+"""State packets: what a robot broadcasts when its trigger fires.
+
+One :class:`StateMessage` per radio frame: sender id, sender time, hand position x_i and
+velocity v_i at the event, the source estimate, the sender's event counter and the link
+sequence number. On the air it is the MAVLink 2 message QBOT_STATE of the project dialect
+(:mod:`qbot_runtime.comm.mavlink_codec`), signed.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class StateMessage:
+    sender: int
+    time: float
+    position: tuple[float, float]
+    velocity: tuple[float, float]
+    estimate: tuple[float, float]
+    events: int
+    seq: int = 0

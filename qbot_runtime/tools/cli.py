@@ -1,0 +1,482 @@
+"""The ``qbot`` command line.
+
+    qbot sim CONFIG [--runs N] [--seed S] [--jobs J] [--set key=value ...] [--json PATH] [--plot DIR] [--log DIR]
+    qbot check-gains CONFIG [--set key=value ...]
+    qbot config-keys
+    qbot emulate CONFIG --out DIR [--base kobuki|create] [--natnet-version 4.1] [--duration S]
+    qbot preflight ROBOT_CONFIG [--json PATH]
+    qbot run ROBOT_FILE [--robot ID] [--log PATH] [--duration S] [--realtime] [--cpus LIST]
+    qbot log info FILE | qbot log export FILE --format csv|parquet|tlog [--channels ...]
+    qbot replay FILE
+    qbot report DIR [--json PATH] [--plot DIR]
+    qbot sil CONFIG [--duration S] [--out DIR]
+    qbot bench [--json PATH] [--quick] [--plot DIR]
+    qbot sweep CONFIG --grid key=v1,v2 [--grid ...] --runs N [--scheduler ADDRESS] [--out DIR]
+
+Every error the project raises on purpose (:class:`~qbot_runtime.errors.QbotError`) ends
+the program with one line on stderr and exit status 2, never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+from qbot_runtime import __version__
+from qbot_runtime.config.scenario import Scenario, load_scenario
+from qbot_runtime.errors import ConfigError, QbotError
+from qbot_runtime.config.limits import check_memory
+
+
+def _positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {v}")
+    return v
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with one-line errors: the command, the flag and the reason, exit status 2."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+MAX_SECONDS = 1e7  #: about 116 days: longer than any trial, short of an overflow
+
+
+def _seconds(text: str) -> float:
+    """A finite, positive number of seconds (argparse type): nan, inf, 0 and -1 refused."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected seconds, got {text!r}") from None
+    if not (0.0 < v <= MAX_SECONDS):  # NaN fails this too
+        raise argparse.ArgumentTypeError(f"must be a number of seconds in (0, {MAX_SECONDS:g}], got {text!r}")
+    return v
+
+
+def _seconds_or_zero(text: str) -> float:
+    """Like :func:`_seconds`, and 0 for "off"."""
+    try:
+        if float(text) == 0.0:
+            return 0.0
+    except ValueError:
+        pass
+    return _seconds(text)
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="qbot", description="Multi-robot signal source localisation runtime (Pan et al. 2018).")
+    p.add_argument("--version", action="version", version=f"qbot-runtime {__version__}")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    s = sub.add_parser("sim", help="run a scenario in the in-process simulator and print the paper's table")
+    s.add_argument("config", help="scenario YAML, e.g. config/paper_case1.yaml")
+    s.add_argument("--runs", type=_positive_int, default=1, help="independent seeded runs (default 1)")
+    s.add_argument("--seed", type=int, default=None, help="seed of the first run (default: sim.seed); run k uses seed + k")
+    s.add_argument("--jobs", type=_positive_int, default=None, help="worker processes (default: min(runs, CPUs))")
+    s.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a config key, e.g. --set particle_filter.particles=2000 (repeatable)")
+    s.add_argument("--json", type=Path, default=None, metavar="PATH", help="write the table as JSON")
+    s.add_argument("--plot", type=Path, default=None, metavar="DIR", help="write PNG figures (trajectories, LE_i(t))")
+    s.add_argument("--log", type=Path, default=None, metavar="DIR",
+                   help="write trial logs (one MCAP per robot) into DIR/seed<S>/, as qbot run does")
+    s.add_argument("--quiet", action="store_true", help="no progress bar")
+
+    g = sub.add_parser("check-gains", help="Theorem 1's conditions and the closed-loop eigenvalues")
+    g.add_argument("config")
+    g.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+
+    sub.add_parser("config-keys", help="every configuration key with its default and meaning")
+
+    e = sub.add_parser("emulate", help="start the simulated world and every device emulator of a scenario")
+    e.add_argument("config", help="scenario YAML")
+    e.add_argument("--out", type=Path, required=True, metavar="DIR", help="folder for robot<ID>.yaml, team.key, scenario.yaml")
+    e.add_argument("--base", choices=["kobuki", "create"], default="kobuki", help="which base to emulate (default kobuki)")
+    e.add_argument("--natnet-version", default="4.1", choices=["3.0", "3.1", "4.0", "4.1"])
+    e.add_argument("--seed", type=int, default=0)
+    e.add_argument("--duration", type=_seconds, default=None, metavar="S", help="stop after S seconds (default: until interrupted)")
+    e.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+
+    r = sub.add_parser("run", help="run one robot: its devices, the 1 kHz loop, failsafes, the trial log")
+    r.add_argument("config", help="the robot file (robot<ID>.yaml)")
+    r.add_argument("--robot", type=int, default=None, metavar="ID", help="check that the file is this robot's")
+    r.add_argument("--log", type=Path, default=None, metavar="PATH", help="MCAP log file (default: logs/robot<ID>-<time>.mcap)")
+    r.add_argument("--no-log", action="store_true", help="run without a log")
+    r.add_argument("--overwrite", action="store_true", help="replace an existing file at --log (refused otherwise)")
+    r.add_argument("--duration", type=_seconds, default=None, metavar="S", help="stop after S seconds (default: until Ctrl-C)")
+    r.add_argument("--realtime", action="store_true", help="ask for SCHED_FIFO (warns when not permitted)")
+    r.add_argument("--cpus", default=None, metavar="LIST", help="pin to these CPUs, e.g. 1 or 0,1")
+    r.add_argument("--quiet", action="store_true", help="no live status line")
+
+    lg = sub.add_parser("log", help="inspect or export a trial log")
+    lsub = lg.add_subparsers(dest="log_command", required=True, metavar="ACTION")
+    li = lsub.add_parser("info", help="channels, counts, time span, metadata; how much of a cut file was recovered")
+    li.add_argument("file")
+    le = lsub.add_parser("export", help="export channels to csv, parquet or tlog")
+    le.add_argument("file")
+    le.add_argument("--format", required=True, choices=["csv", "parquet", "tlog"])
+    le.add_argument("--channels", default=None, help="comma-separated channel names (default: all)")
+    le.add_argument("--out", type=Path, default=None, metavar="PATH")
+
+    rp = sub.add_parser("replay", help="feed a log's inputs through the estimator and controller again")
+    rp.add_argument("file")
+    rp.add_argument("--json", type=Path, default=None, metavar="PATH")
+
+    rep = sub.add_parser("report", help="the paper's table and figures from a folder of trial logs")
+    rep.add_argument("dir")
+    rep.add_argument("--json", type=Path, default=None, metavar="PATH")
+    rep.add_argument("--plot", type=Path, default=None, metavar="DIR")
+
+    sl = sub.add_parser("sil", help="rehearse a trial: the emulators and one qbot run process per robot, in real time")
+    sl.add_argument("config", help="scenario YAML")
+    sl.add_argument("--duration", type=_seconds, default=10.0, metavar="S", help="seconds of real time (default 10)")
+    sl.add_argument("--out", type=Path, default=None, metavar="DIR", help="default: sil-<date>-<time>")
+    sl.add_argument("--base", choices=["kobuki", "create"], default="kobuki")
+    sl.add_argument("--seed", type=int, default=0)
+    sl.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    sl.add_argument("--json", type=Path, default=None, metavar="PATH")
+    sl.add_argument("--plot", type=Path, default=None, metavar="DIR")
+
+    b = sub.add_parser("bench", help="benchmarks: particle filter, robot step, SIL speed, memory")
+    b.add_argument("--json", type=Path, default=None, metavar="PATH")
+    b.add_argument("--quick", action="store_true", help="fewer calls, shorter horizons (about 20 s)")
+    b.add_argument("--plot", type=Path, default=None, metavar="DIR", help="write sil_cost.png into DIR")
+    b.add_argument("--sizes", action="append", default=[], metavar="NAME=VALUE",
+                   help="change one size, e.g. pf_particles=1000,10000 or sil=3x10000x1.0 (repeatable)")
+
+    w = sub.add_parser("sweep", help="run a grid of configurations, one table row per combination")
+    w.add_argument("config")
+    w.add_argument("--grid", action="append", required=True, metavar="KEY=V1,V2,...",
+                   help="a key and its values (repeatable: the cartesian product runs)")
+    w.add_argument("--runs", type=_positive_int, default=1)
+    w.add_argument("--seed", type=int, default=None)
+    w.add_argument("--jobs", type=_positive_int, default=None)
+    w.add_argument("--scheduler", default=None, metavar="ADDRESS", help="a Dask scheduler, e.g. tcp://127.0.0.1:8786")
+    w.add_argument("--out", type=Path, default=None, metavar="DIR",
+                   help="results.jsonl is appended as runs finish; a rerun skips finished runs")
+    w.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+
+    f = sub.add_parser("preflight", help="open every device of a robot config, report what answered")
+    f.add_argument("robot_config", help="robot YAML, e.g. one written by `qbot emulate`")
+    f.add_argument("--json", type=Path, default=None, metavar="PATH")
+    f.add_argument("--wait", type=_seconds, default=2.0, metavar="S", help="how long to wait for live data per device")
+    f.add_argument("--listen", type=_seconds_or_zero, default=None, metavar="S",
+                   help="listen on the radio at least S s for other robots: one id from two sources, this robot's "
+                        "own id, a clock beyond security.max_age fail the check (default: as long as --wait; 0: off)")
+    return p
+
+
+def _run_one(args):
+    """Worker entry point (top level so a process pool can pickle it)."""
+    from qbot_runtime.registry import resolve
+
+    scenario, seed, log_dir = args
+    return resolve("sim.run_once")(scenario, seed, None, log_dir)
+
+
+def _simulate(sc: Scenario, seeds: list[int], jobs: int, quiet: bool, log_root: Path | None = None):
+    from tqdm import tqdm
+
+    from qbot_runtime.registry import resolve
+
+    run_once = resolve("sim.run_once")
+    results = []
+    if jobs <= 1 or len(seeds) == 1:
+        for seed in seeds:
+            with tqdm(total=100, desc=f"{sc.name} seed {seed}", unit="%", disable=quiet, leave=False,
+                      bar_format="{desc}: {percentage:3.0f}%|{bar}| {elapsed}<{remaining}") as bar:
+                def progress(frac, bar=bar):
+                    bar.n = int(100 * frac)
+                    bar.refresh()
+                results.append(run_once(sc, seed, progress, _log_dir(log_root, seed)))
+        return results
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    with ProcessPoolExecutor(max_workers=jobs, initializer=_one_thread_per_job) as pool:
+        futures = {pool.submit(_run_one, (sc, seed, _log_dir(log_root, seed))): seed for seed in seeds}
+        by_seed = {}
+        with tqdm(total=len(seeds), desc=f"{sc.name} ({jobs} jobs)", unit="run", disable=quiet) as bar:
+            for fut in as_completed(futures):
+                by_seed[futures[fut]] = fut.result()
+                bar.update(1)
+    return [by_seed[s] for s in seeds]
+
+
+def _one_thread_per_job() -> None:
+    """Pool initializer: one thread per job process (the batch world would use every core)."""
+    from qbot_runtime.registry import resolve
+
+    try:
+        set_default_threads = resolve("sim.set_default_threads")
+    except ImportError:  # pragma: no cover - the simulator is not installed
+        return
+    set_default_threads(1)
+
+
+def _log_dir(root: Path | None, seed: int) -> Path | None:
+    return None if root is None else root / f"seed{seed}"
+
+
+def cmd_sim(args) -> int:
+    from qbot_runtime.algorithm.metrics import format_table, summarise
+
+    sc = load_scenario(args.config, args.overrides)
+    seed0 = sc.sim.seed if args.seed is None else args.seed
+    seeds = [seed0 + k for k in range(args.runs)]
+    jobs = args.jobs or min(args.runs, os.cpu_count() or 1)
+    check_memory(sc, len(sc.robots), jobs, source=args.config)
+    t0 = time.perf_counter()
+    results = _simulate(sc, seeds, jobs, args.quiet, args.log)
+    wall = time.perf_counter() - t0
+    ids = [r.id for r in sc.robots]
+    rows = summarise(ids, [r.fre for r in results], [r.le for r in results])
+    rule = sc.trigger.rule + (f" (epsilon {sc.trigger.floor:g})" if sc.trigger.rule == "floor" else "")
+    print(f"{sc.name}: {args.runs} run(s), seeds {seeds[0]}..{seeds[-1]}, {sc.sim.duration:g} s at "
+          f"{sc.sim.dt * 1000:g} ms, N = {sc.particle_filter.particles}, trigger rule {rule}, {wall:.1f} s wall")
+    print(format_table(rows, sc.paper_table, sc.paper_table_name))
+    if args.log is not None:
+        print(f"wrote trial logs to {args.log} (qbot report {args.log})")
+    if args.json is not None:
+        doc = {"runs": args.runs, "seed": seed0,
+               "robots": [{"id": r.id, "fre_mean": r.fre_mean, "fre_std": r.fre_std,
+                           "le_mean": r.le_mean, "le_std": r.le_std} for r in rows],
+               "wall_s": wall, "scenario": sc.name, "trigger_rule": sc.trigger.rule}
+        _write(args.json, json.dumps(doc, indent=2) + "\n")
+        print(f"wrote {args.json}")
+    if args.plot is not None:
+        from qbot_runtime.tools.plots import plot_runs
+
+        try:
+            args.plot.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise ConfigError(f"cannot create the plot folder ({exc.strerror})", source=str(args.plot)) from None
+        for path in plot_runs(sc, results, args.plot):
+            print(f"wrote {path}")
+    return 0
+
+
+def _write(path: Path, text: str) -> None:
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(text)
+    except OSError as exc:
+        raise ConfigError(f"cannot write ({exc.strerror})", source=str(path)) from None
+
+
+def cmd_check_gains(args) -> int:
+    from qbot_runtime.algorithm.gains import check_gains, format_report
+
+    sc = load_scenario(args.config, args.overrides)
+    print(format_report(sc, check_gains(sc)))
+    return 0
+
+
+def cmd_config_keys(_args) -> int:
+    from qbot_runtime.config.schema import describe
+
+    for name, tp, default, doc in describe(Scenario):
+        if tp == "section":
+            print(f"\n[{name}] {doc}")
+        else:
+            print(f"  {name} = {default}  ({tp})  {doc}")
+    return 0
+
+
+def cmd_emulate(args) -> int:
+    import signal
+    import threading
+
+    from qbot_runtime.registry import resolve
+
+    major, minor = (int(v) for v in args.natnet_version.split("."))
+    load_scenario(args.config, args.overrides)  # one clean ConfigError before anything starts
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    emu = resolve("sim.emulation")(args.config, args.out, seed=args.seed, base=args.base,
+                                   natnet_version=(major, minor), overrides=args.overrides)
+    try:
+        emu.start()
+    except OSError as exc:
+        raise ConfigError(f"cannot start the emulators ({exc})") from None
+    try:
+        for rid, path in emu.robot_files.items():
+            print(f"robot {rid}: {path}")
+        print(f"natnet server on 127.0.0.1:{emu.natnet.command_port} (NatNet {args.natnet_version})")
+        print("ready", flush=True)
+        stop.wait(args.duration)
+    finally:
+        emu.close()
+    print("stopped", flush=True)
+    return 0
+
+
+def cmd_run(args) -> int:
+    from qbot_runtime.config.robot_file import load_robot_config
+    from qbot_runtime.runtime.robot_runtime import run_robot
+
+    rc = load_robot_config(args.config)
+    if args.robot is not None and args.robot != rc.robot_id:
+        raise ConfigError(f"this is robot {rc.robot_id}'s file, not robot {args.robot}'s", source=args.config,
+                          key="robot_id")
+    log = None
+    if not args.no_log:
+        log = args.log or Path("logs") / f"robot{rc.robot_id}-{time.strftime('%Y%m%d-%H%M%S')}.mcap"
+        if log.is_file() and log.stat().st_size > 0 and not args.overwrite:
+            raise ConfigError("exists (the log of an earlier trial, or another file): give another path, "
+                              "or --overwrite to replace it", source=f"--log {log}")
+    cpus = None
+    if args.cpus:
+        try:
+            cpus = [int(c) for c in args.cpus.split(",")]
+        except ValueError:
+            raise ConfigError(f"--cpus expects a comma-separated list of integers, got {args.cpus!r}") from None
+    result = run_robot(rc, log_path=log, duration=args.duration, realtime=args.realtime, cpus=cpus,
+                       status=not args.quiet)
+    s = result["summary"] or {}
+    print(f"robot {result['robot']}: {result['ticks']} ticks at {result['achieved_rate']:.1f} Hz, "
+          f"{result['overruns']} overruns; fre {s.get('fre', 0.0):.2f} %"
+          + (f", LE {s['le']:.3f} m" if s.get("le") is not None else "")
+          + (f"; log {result['log']}" if result["log"] else ""))
+    faults = result["faults"]
+    for line in format_faults(faults):
+        print(f"robot {result['robot']}: {line}")
+    if faults["log_error"] is not None:
+        print(f"qbot run: error: the trial log failed: {faults['log_error']}", file=sys.stderr)
+        return 3
+    return 0
+
+
+def format_faults(faults: dict) -> list[str]:
+    """What went wrong in a run, for people: failsafe transitions, devices, the log."""
+    lines = []
+    stops = [tr for tr in faults["transitions"] if tr["to"] != "RUN"]
+    if stops:
+        causes = sorted({tr["cause"] for tr in stops})
+        lines.append(f"failsafe: {len(faults['transitions'])} transition(s), causes {', '.join(causes)}; "
+                     f"ended in {faults['final_mode']}" + (f" ({faults['final_cause']})" if faults["final_cause"] else ""))
+    events = faults["device_events"]
+    for kind in sorted({e["device"] for e in events}):
+        mine = [e for e in events if e["device"] == kind]
+        counts = {name: sum(1 for e in mine if e["event"] == name) for name in ("lost", "reopened", "guard_stop")}
+        parts = [f"{n} {name.replace('_', ' ')}" for name, n in counts.items() if n]
+        last = mine[-1]
+        lines.append(f"{kind}: {', '.join(parts) or mine[-1]['event']}; last: {last['event']}: {last['detail']}")
+    for rid, c in sorted(faults.get("id_conflicts", {}).items()):
+        lines.append(f"radio: identity conflict: robot id {rid} heard from {', '.join(c['sources'])}; "
+                     f"{c['dropped']} frame(s) refused, accepted only from {c['bound'] or 'nobody'}")
+    if faults["invalid_readings"]:
+        lines.append(f"sensor: {faults['invalid_readings']} reading(s) outside the plausible range dropped")
+    if faults["log_error"] is not None:
+        after = faults.get("log_error_detected_after")
+        lines.append("log: writing failed" + (f" (seen {after:.2f} s after the failed write)" if after is not None else "")
+                     + f": {faults['log_error']}; the rest of the run is not logged")
+    return lines
+
+
+def cmd_log(args) -> int:
+    from qbot_runtime.logs.log_reader import export, format_export, format_info, log_info
+
+    if args.log_command == "info":
+        print(format_info(log_info(args.file)))
+    else:
+        print(format_export(export(args.file, args.format, args.out, args.channels)))
+    return 0
+
+
+def cmd_replay(args) -> int:
+    from qbot_runtime.tools.replay import format_replay, replay
+
+    res = replay(args.file)
+    print(format_replay(res))
+    if args.json is not None:
+        _write(args.json, json.dumps(res.as_dict(), indent=2) + "\n")
+    return 0 if res.identical else 1
+
+
+def cmd_report(args) -> int:
+    from qbot_runtime.tools.report import report
+
+    return report(Path(args.dir), json_path=args.json, plot_dir=args.plot)
+
+
+def cmd_sil(args) -> int:
+    from qbot_runtime.tools.report import report
+    from qbot_runtime.tools.sil import crash_report, run_sil
+
+    sc = load_scenario(args.config, args.overrides)  # one clean error before anything starts
+    check_memory(sc, 1, len(sc.robots), source=args.config)  # one qbot run process per robot
+    out = args.out or Path(f"sil-{time.strftime('%Y%m%d-%H%M%S')}")
+    if any((out / "trial").glob("robot*.mcap")):
+        raise ConfigError("holds the logs of an earlier rehearsal: give another --out", source=str(out / "trial"))
+    print(f"sil: {args.duration:g} s in real time, logs in {out / 'trial'}", flush=True)
+    robots, trial = run_sil(args.config, out, args.duration, base=args.base, overrides=args.overrides,
+                            seed=args.seed)
+    crashed = [r for r in robots if r.returncode != 0]
+    for r in crashed:
+        print("sil: " + crash_report(r), file=sys.stderr)
+    if all(not r.log.exists() for r in robots):
+        raise ConfigError("no robot wrote a log", source=str(trial))
+    report(trial, json_path=args.json, plot_dir=args.plot)
+    return 1 if crashed else 0
+
+
+def cmd_bench(args) -> int:
+    from qbot_runtime.tools.bench import main as bench_main
+
+    argv = (["--quick"] if args.quick else []) + (["--json", str(args.json)] if args.json else [])
+    argv += (["--plot", str(args.plot)] if args.plot else []) + [a for s in args.sizes for a in ("--sizes", s)]
+    return bench_main(argv)
+
+
+def cmd_sweep(args) -> int:
+    from qbot_runtime.tools.sweep import format_sweep, parse_grid, run_sweep
+
+    rows = run_sweep(args.config, parse_grid(args.grid), args.runs, seed=args.seed, jobs=args.jobs,
+                     scheduler=args.scheduler, out_dir=args.out, progress=True, overrides=args.overrides)
+    print(format_sweep(rows))
+    return 0
+
+
+def cmd_preflight(args) -> int:
+    from qbot_runtime.tools.preflight import format_reports, run_preflight
+    from qbot_runtime.config.robot_file import load_robot_config
+
+    rc = load_robot_config(args.robot_config)
+    reports = run_preflight(rc, wait_s=args.wait, listen_s=args.listen)
+    print(format_reports(rc, reports))
+    if args.json is not None:
+        doc = {"robot": rc.robot_id, "ok": all(r.ok for r in reports),
+               "devices": [{"kind": r.kind, "url": r.url, "ok": r.ok, "info": r.info, "error": r.error}
+                           for r in reports]}
+        _write(args.json, json.dumps(doc, indent=2, default=str) + "\n")
+    return 0 if all(r.ok for r in reports) else 1
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    handler = {"sim": cmd_sim, "check-gains": cmd_check_gains, "config-keys": cmd_config_keys,
+               "emulate": cmd_emulate, "preflight": cmd_preflight, "bench": cmd_bench,
+               "sweep": cmd_sweep, "run": cmd_run, "log": cmd_log, "replay": cmd_replay,
+               "report": cmd_report, "sil": cmd_sil}[args.command]
+    try:
+        return handler(args)
+    except QbotError as exc:
+        print(f"qbot: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("qbot: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,82 @@
+"""Figures like the paper's Figures 3-6: trajectories over the field, and LE_i(t).
+
+``trajectories.png``  six panels at t = 0 .. T: the noise-free field as the background,
+                      initial positions (red dots), trajectories (black), current
+                      positions (yellow stars), the source (red star), the estimates (x)
+``localisation_error.png``  LE_i(t) of the first run, and the mean and spread over all runs
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from qbot_runtime.config.scenario import Scenario
+from qbot_runtime.algorithm.signal_model import SignalModel
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_runs(sc: Scenario, results, out_dir: Path) -> list[Path]:
+    plt = _pyplot()
+    out_dir = Path(out_dir)
+    paths = [out_dir / "trajectories.png", out_dir / "localisation_error.png"]
+    run = results[0]
+    model = SignalModel.from_config(sc.field)
+    a = sc.arena
+    gx, gy = np.meshgrid(np.linspace(a.x_min, a.x_max, 200), np.linspace(a.y_min, a.y_max, 200))
+    field = model.mean(np.stack([gx, gy], axis=-1), sc.source)
+    T = run.t[-1]
+    times = np.linspace(0.0, T, 6)
+    fig, axes = plt.subplots(2, 3, figsize=(13, 8.5), constrained_layout=True)
+    for panel, (ax, tt) in enumerate(zip(axes.flat, times)):
+        k = int(np.searchsorted(run.t, tt - 1e-9))
+        k = min(k, len(run.t) - 1)
+        cs = ax.contourf(gx, gy, field, levels=20, cmap="viridis")
+        for i in range(len(run.ids)):
+            ax.plot(run.hand[i, : k + 1, 0], run.hand[i, : k + 1, 1], "k-", lw=1)
+            ax.plot(*run.hand[i, 0], "o", color="red", ms=5)
+            ax.plot(*run.hand[i, k], "*", color="yellow", mec="k", mew=0.4, ms=11)
+            ax.plot(*run.fused[i, k], "x", color="white", ms=6)
+        ax.plot(*sc.source, "*", color="red", mec="k", ms=18)
+        ax.set_xlim(a.x_min, a.x_max)
+        ax.set_ylim(a.y_min, a.y_max)
+        ax.set_aspect("equal")
+        ax.set_title(f"({'abcdef'[panel]}) t = {run.t[k]:.1f} s")
+        ax.set_xlabel("x (m)")
+        ax.set_ylabel("y (m)")
+    fig.colorbar(cs, ax=axes, shrink=0.6, label="signal strength f(x, r)")
+    fig.suptitle(f"{sc.name}: movement of {len(run.ids)} robots (seed {run.seed}); x = fused estimates p'_s")
+    fig.savefig(paths[0], dpi=110)
+    plt.close(fig)
+
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.5), constrained_layout=True)
+    for i, rid in enumerate(run.ids):
+        axes[0].plot(run.t, run.le_t[i], label=f"robot {rid}")
+    axes[0].set_title(f"LE_i(t), seed {run.seed}")
+    n = min(len(r.t) for r in results)
+    stack = np.stack([r.le_t[:, :n] for r in results])  # (runs, robots, K)
+    t = run.t[:n]
+    for i, rid in enumerate(run.ids):
+        m = stack[:, i].mean(axis=0)
+        lo, hi = np.percentile(stack[:, i], [10, 90], axis=0)
+        axes[1].plot(t, m, label=f"robot {rid} mean")
+        axes[1].fill_between(t, lo, hi, alpha=0.2)
+    axes[1].set_title(f"LE_i(t) over {len(results)} run(s): mean, 10-90 % band")
+    for ax in axes:
+        ax.set_xlabel("t (s)")
+        ax.set_ylabel("localisation error (m)")
+        ax.set_yscale("log")
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend()
+    fig.savefig(paths[1], dpi=110)
+    plt.close(fig)
+    return paths

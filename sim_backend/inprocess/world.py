@@ -1,0 +1,223 @@
+"""The lock-step world: n simulated Qbots, their devices, and one RobotNode per robot.
+
+Each tick at t = k dt: every robot's node reads its simulated devices and commands its
+base (the order does not matter: radio frames are never delivered in the tick they were
+sent), then every body advances by dt under its wheel torques, eq. (1).
+
+Randomness: one seed spawns, through :class:`numpy.random.SeedSequence`, an independent
+generator for each robot's particle filter, mocap and sensor, and one for the radio
+channel; the same seed gives the same run.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from qbot_runtime.config.scenario import Scenario
+from qbot_runtime.algorithm.event_trigger import communication_frequency
+from qbot_runtime.runtime.failsafe import Mode
+from qbot_runtime.comm.mavlink_codec import SIGNING_EPOCH, MavlinkCodec
+from qbot_runtime.runtime.node import RobotNode
+from qbot_runtime.algorithm.robot import RobotCore
+from qbot_runtime.runtime.robot_runtime import Supervisor
+from qbot_runtime.algorithm.signal_model import SignalModel
+
+from sim_backend.inprocess.devices import SimClock, SimMocap, SimMotorBase, SimRadioChannel, SimSignalSensor
+from sim_backend.dynamics import QbotBody
+
+
+#: simulated runs sign their packets as if they started at 2026-01-01 00:00 UTC
+SIM_SIGNING_START = SIGNING_EPOCH + 11 * 365.25 * 86400.0
+
+
+@dataclass
+class RunResult:
+    """What one seeded run produced: the paper's metrics and the recorded trajectories."""
+
+    seed: int
+    ids: list[int]
+    fre: list[float]  #: (36), %, per robot
+    le: list[float]  #: (37) at the end of the run, m, per robot
+    events: list[int]
+    samples: list[int]
+    wall_s: float
+    t: np.ndarray = field(repr=False)  #: (K,) recorded times
+    body: np.ndarray = field(repr=False)  #: (n, K, 3) centre x, y, theta
+    hand: np.ndarray = field(repr=False)  #: (n, K, 2)
+    fused: np.ndarray = field(repr=False)  #: (n, K, 2) p'_s
+    leader: np.ndarray = field(repr=False)  #: (n, K, 2) NaN where the robot hosts none
+    le_t: np.ndarray = field(repr=False)  #: (n, K) LE_i(t)
+    counters: dict = field(default_factory=dict)
+
+    def start_distance(self, source) -> np.ndarray:
+        return np.linalg.norm(self.hand[:, 0, :] - np.asarray(source), axis=1)
+
+    def end_distance(self, source) -> np.ndarray:
+        return np.linalg.norm(self.hand[:, -1, :] - np.asarray(source), axis=1)
+
+
+class World:
+    """The simulated team of a scenario, ready to be stepped."""
+
+    def __init__(self, scenario: Scenario, seed: int, log_dir=None):
+        self.sc = scenario
+        self.seed = seed
+        self.clock = SimClock(0.0)
+        n = len(scenario.robots)
+        seqs = np.random.SeedSequence(seed).spawn(3 * n + 2)
+        gens = [np.random.default_rng(s) for s in seqs[:-1]]
+        # the team's signing key, and a signing clock that follows simulated time, so a run
+        # signs and checks its packets exactly as robots do and still repeats bit for bit
+        key = np.random.default_rng(seqs[-1]).bytes(32)
+        sign_clock = lambda: SIM_SIGNING_START + self.clock.t  # noqa: E731
+        self.channel = SimRadioChannel(self.clock, scenario.radio.range, scenario.radio.loss,
+                                       scenario.radio.latency, gens[-1])
+        field_model = SignalModel.from_config(scenario.field)
+        self.bodies: list[QbotBody] = []
+        self.nodes: list[RobotNode] = []
+        self.mocaps: list[SimMocap] = []
+        self.sensors: list[SimSignalSensor] = []
+        self.bases: list[SimMotorBase] = []
+        core_seqs = []
+        for k, r in enumerate(scenario.robots):
+            body = QbotBody.from_hand(r.position, r.velocity, r.heading, scenario.robot_model)
+            mocap = SimMocap(body, scenario.mocap, self.clock, gens[3 * k + 1])
+            sensor = SimSignalSensor(body, scenario.source, field_model, scenario.sensor.rate,
+                                     self.clock, gens[3 * k + 2])
+            base = SimMotorBase(body, scenario.robot_model, self.clock)
+            radio = self.channel.endpoint(body, f"robot{r.id}")
+            core = RobotCore(scenario, r.id, gens[3 * k])
+            core_seqs.append(seqs[3 * k])
+            self.bodies.append(body)
+            self.mocaps.append(mocap)
+            self.sensors.append(sensor)
+            self.bases.append(base)
+            codec = MavlinkCodec(r.id, key=key, clock=sign_clock)
+            self.nodes.append(RobotNode(core, mocap, sensor, base, radio, codec))
+        # the same failsafes as on a robot (with ideal sensing they stay in RUN)
+        self.supervisors = [Supervisor(node.core) for node in self.nodes]
+        self.modes = [Mode.RUN] * n
+        self.loggers = []
+        if log_dir is not None:
+            from qbot_runtime.logs.channels import RobotLogger, metadata
+            from qbot_runtime.logs.trial_log import TrialLog
+
+            log_dir = Path(log_dir)
+            log_dir.mkdir(parents=True, exist_ok=True)
+            for node, sq in zip(self.nodes, core_seqs):
+                log = TrialLog(log_dir / f"robot{node.core.id}.mcap", metadata=metadata(scenario, node.core.id, sq),
+                               queue_size=1_000_000)
+                self.loggers.append(RobotLogger(log, node.core))
+        self.k = 0
+        self.last_outputs = [None] * n
+
+    def step(self):
+        """One tick: every node, then every body."""
+        t = self.k * self.sc.sim.dt
+        self.clock.t = t
+        outs = []
+        for i, (node, sup) in enumerate(zip(self.nodes, self.supervisors)):
+            inp = node.sense(t)
+            inp.may_broadcast = self.modes[i] is Mode.RUN
+            out = node.core.step(inp)
+            dec, command = sup.decide(inp, out)
+            self.modes[i] = dec.mode
+            tx = node.act(out, command, hold=dec.mode is Mode.HOLD)
+            if self.loggers:
+                self.loggers[i].tick(self.k, inp, out, dec, command, False, node.last_rx, tx)
+            outs.append(out)
+        dt = self.sc.sim.dt
+        for body in self.bodies:
+            body.step(dt)
+        self.k += 1
+        self.last_outputs = outs
+        return outs
+
+    def run(self, progress=None) -> RunResult:
+        """Run the scenario's duration, recording every ``sim.record_every`` seconds."""
+        sc = self.sc
+        steps = sc.steps
+        stride = max(1, int(round(sc.sim.record_every / sc.sim.dt)))
+        n = len(self.nodes)
+        K = steps // stride + 1
+        rec_t = np.full(K, np.nan)
+        body = np.full((n, K, 3), np.nan)
+        hand = np.full((n, K, 2), np.nan)
+        fused = np.full((n, K, 2), np.nan)
+        leader = np.full((n, K, 2), np.nan)
+        src = np.asarray(sc.source, float)
+        wall0 = time.perf_counter()
+        row = 0
+        report_every = max(1, steps // 100)
+        for k in range(steps + 1):
+            outs = self.step() if k < steps else self._observe()
+            if k % stride == 0 or k == steps:
+                if row >= K:
+                    row = K - 1
+                rec_t[row] = k * sc.sim.dt
+                for i, (b, o) in enumerate(zip(self.bodies, outs)):
+                    body[i, row] = (b.x, b.y, b.theta)
+                    hand[i, row] = b.hand
+                    if o is not None:
+                        fused[i, row] = o.fused
+                        if o.leader is not None:
+                            leader[i, row] = o.leader
+                row += 1
+            if progress is not None and k % report_every == 0:
+                progress(k / steps)
+        for lg in self.loggers:
+            lg.summary(self.clock.t, sc.source, {"pf_resamples": lg.core.pf.resamples})
+            lg.log.close()
+        keep = ~np.isnan(rec_t)
+        rec_t, body, hand, fused, leader = rec_t[keep], body[:, keep], hand[:, keep], fused[:, keep], leader[:, keep]
+        le_t = np.linalg.norm(fused - src, axis=2)
+        triggers = [node.core.trigger for node in self.nodes]
+        final = [o.fused if o is not None else (math.nan, math.nan) for o in self.last_outputs]
+        return RunResult(
+            seed=self.seed, ids=[r.id for r in sc.robots],
+            fre=[communication_frequency(tr.events, tr.samples) for tr in triggers],
+            le=[float(np.hypot(f[0] - src[0], f[1] - src[1])) for f in final],
+            events=[tr.events for tr in triggers], samples=[tr.samples for tr in triggers],
+            wall_s=time.perf_counter() - wall0,
+            t=rec_t, body=body, hand=hand, fused=fused, leader=leader, le_t=le_t,
+            counters={
+                "pf_resamples": [nd.core.pf.resamples for nd in self.nodes],
+                "pf_reinitialisations": [nd.core.pf.reinitialisations for nd in self.nodes],
+                "radio_sent": [nd.radio.counters.sent for nd in self.nodes],
+                "radio_received": [nd.radio.counters.received for nd in self.nodes],
+                "bad_packets": [nd.bad_packets for nd in self.nodes],
+                "packets_lost": [sum(e.lost for e in nd.core.neighbours) for nd in self.nodes],
+                "failsafe_transitions": [sp.failsafe.transition_count for sp in self.supervisors],
+            })
+
+    def _observe(self):
+        """The state at the end of the run, without stepping (the last recorded sample)."""
+        return self.last_outputs
+
+
+def run_once(scenario: Scenario, seed: int, progress=None, log_dir=None) -> RunResult:
+    """One seeded run of a scenario; with ``log_dir``, one trial log per robot in it.
+
+    ``sim.backend`` picks the simulator: the vectorised :class:`~sim_backend.batch.batch_world.BatchWorld`
+    (``auto`` when the scenario allows it and no logs are asked for) or :class:`World`.
+    """
+    from qbot_runtime.errors import ConfigError
+
+    from sim_backend.batch.batch_world import run_batch, supports
+
+    backend = scenario.sim.backend
+    if backend != "world":
+        ok, why = supports(scenario)
+        if backend == "batch" and not ok:
+            raise ConfigError(f"sim.backend 'batch' cannot run this scenario: {why}", key="sim.backend")
+        if backend == "batch" and log_dir is not None:
+            raise ConfigError("sim.backend 'batch' writes no trial logs; use 'world' or 'auto' with --log",
+                              key="sim.backend")
+        if ok and log_dir is None:
+            return run_batch(scenario, seed, progress)  # its helper threads stop at the end
+    return World(scenario, seed, log_dir).run(progress)
