@@ -1,4 +1,4 @@
-"""Devices named by URL, resolved lazily to driver classes (DESIGN.md section 2).
+"""Devices named by URL, resolved lazily to driver classes (docs/design.md section 2).
 
 A robot config names each device by a URL, for example::
 

@@ -1,4 +1,4 @@
-"""Typed errors of the runtime (DESIGN.md section 3).
+"""Typed errors of the runtime (docs/design.md section 3).
 
 Every error the project raises on purpose derives from :class:`QbotError`, so a caller
 can catch one type at the top of a program and print a clean message. Drivers never let a
@@ -35,8 +35,9 @@ class DeviceIOError(QbotError):
     """Reading from or writing to an open device failed."""
 
 
-class DeviceTimeout(DeviceIOError):
-    """A device did not answer within its timeout."""
+class DeviceTimeout(DeviceIOError, TimeoutError):
+    """A device did not answer within its timeout (also a :class:`TimeoutError`, so code
+    that handles the built-in timeouts handles it too)."""
 
 
 class PacketError(QbotError):

@@ -1,4 +1,4 @@
-"""The ports: the only things the runtime talks to (DESIGN.md section 3).
+"""The ports: the only things the runtime talks to (docs/design.md section 3).
 
 Each port is a small abstract class with one I/O concern, usable as a context manager, and
 never blocking the control loop. Real drivers (``drivers/``) and simulated devices
@@ -49,6 +49,25 @@ class RadioMeta:
 
 
 class _Port(abc.ABC):
+    """What every device port has besides its I/O: how a driver is built from a URL, what it
+    reports to ``qbot preflight``, and how it is released."""
+
+    @classmethod
+    def from_url(cls, url, **context) -> "_Port":
+        """Open the device named by a parsed URL (:class:`~qbot_runtime.device_url.DeviceURL`).
+
+        ``context`` holds what the runtime passes to every driver of the port's kind (a
+        ``clock``; a base's ``robot_model``); a driver ignores what it does not need. A driver
+        that can check its options without opening anything also defines ``check_url(url)``
+        or ``url_options(url)``, which ``qbot run`` calls before any device opens.
+        """
+        raise NotImplementedError(f"{cls.__name__} cannot be opened by URL")
+
+    def info(self) -> dict:
+        """What the device says about itself for ``qbot preflight`` (versions, rates,
+        counters); empty by default."""
+        return {}
+
     def close(self) -> None:  # noqa: B027 - optional for simple devices
         """Release the device. Idempotent."""
 

@@ -1,4 +1,4 @@
-"""Backends found by name, resolved lazily (DESIGN.md section 2).
+"""Backends found by name, resolved lazily (docs/design.md section 2).
 
 ``qbot_runtime`` never imports ``drivers`` or ``sim_backend`` at module level; it names
 what it needs here as ``"module:attribute"`` strings and imports them on first use, the
@@ -14,11 +14,14 @@ from .errors import ConfigError
 
 BACKENDS: dict[str, str] = {
     # the in-process simulator: run_once(scenario, seed, progress=None) -> RunResult
-    "sim.run_once": "sim_backend.inprocess.world:run_once",
+    "sim.run_once": "sim_backend.runs:run_once",
     # threads of the in-process simulator's runs made by this thread: set_default_threads(n)
     "sim.set_default_threads": "sim_backend.batch.batch_world:set_default_threads",
     # every emulated device of a team: Emulation(scenario_path, out_dir, ...)
     "sim.emulation": "sim_backend.emulators.emulate:Emulation",
+    # the simulator classes, for the benchmarks: World(scenario, seed), BatchWorld(scenario, seed, ...)
+    "sim.world": "sim_backend.inprocess.world:World",
+    "sim.batch_world": "sim_backend.batch.batch_world:BatchWorld",
     # a motor base behind its guard process: GuardedBase.from_url(url, robot_model, clock, timeout=...)
     "base.guard": "drivers.base_guard:GuardedBase",
 }

@@ -8,7 +8,8 @@ import pytest
 from qbot_runtime.config.scenario import RobotSection
 from qbot_runtime.errors import ConfigError
 from sim_backend.batch.batch_world import BatchWorld, grid_team, run_batch, supports
-from sim_backend.inprocess.world import World, run_once
+from sim_backend.inprocess.world import World
+from sim_backend.runs import run_once
 
 from .conftest import short_case1
 

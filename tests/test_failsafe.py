@@ -1,4 +1,4 @@
-"""The failsafe state machine and the watchdog (DESIGN.md section 7), on a fake clock.
+"""The failsafe state machine and the watchdog (docs/design.md section 7), on a fake clock.
 
 The bench below is a 1 kHz loop on a FakeClock: a scripted mocap (frame times, tracking flag,
 position), a scripted signal sensor, the failsafe, ``command_for`` and a base that records what

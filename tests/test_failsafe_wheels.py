@@ -35,8 +35,8 @@ OVERRIDES = ["sim.dt=0.002", "particle_filter.particles=1000", "arena.x_max=20",
              "source=[18,18]", "leader.v_max=0.5", "robot_model.v_max=0.5"]
 
 
-def lab(tmp_path):
-    return Emulation(CONFIG / "paper_experiment.yaml", tmp_path / "dev", seed=3, overrides=OVERRIDES,
+def lab(tmp_path, extra=()):
+    return Emulation(CONFIG / "paper_experiment.yaml", tmp_path / "dev", seed=3, overrides=OVERRIDES + list(extra),
                      wheel_delay=0.05, wheel_accel=20.0)
 
 
@@ -233,7 +233,9 @@ def test_a_non_finite_command_stops_the_wheels(tmp_path):
     from qbot_runtime.config.robot_file import load_robot_config
     from qbot_runtime.runtime.robot_runtime import RobotRuntime
 
-    with lab(tmp_path) as emu:
+    # this loop shares the test's process (and its GIL) with every emulator: on a loaded machine
+    # it can miss 0.2 s, which is a loop_stall STOP of its own; the stall rule is tested elsewhere
+    with lab(tmp_path, extra=["failsafe.watchdog_timeout=1.0"]) as emu:
         rt = RobotRuntime(load_robot_config(emu.robot_files[1]), log_path=tmp_path / "r1.mcap", status=False)
         rt.open()
         step = rt.core.step

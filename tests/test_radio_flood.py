@@ -155,8 +155,11 @@ print(json.dumps({"sent": sent, "legit_sent": legit_sent}), flush=True)
 def emulation(tmp_path):
     from sim_backend.emulators.emulate import Emulation
 
+    # the loop shares this process with the emulators and a flooder takes a core: a starved
+    # loop's own 0.2 s stall rule (tested elsewhere) must not end the run here
     with Emulation(CONFIG / "paper_experiment.yaml", tmp_path / "dev", seed=3,
-                   overrides=["sim.dt=0.002", "particle_filter.particles=1000"]) as emu:
+                   overrides=["sim.dt=0.002", "particle_filter.particles=1000",
+                              "failsafe.watchdog_timeout=1.0"]) as emu:
         yield emu
 
 

@@ -175,7 +175,7 @@ def test_a_blocked_loop_thread_is_stopped_by_the_watchdog():
 
 def test_simulated_log_replays_with_no_difference(tmp_path):
     sc = short_case1("sim.duration=1.0")
-    from sim_backend.inprocess.world import run_once
+    from sim_backend.runs import run_once
 
     run_once(sc, 4, log_dir=tmp_path)
     for rid in (1, 2, 3):
@@ -188,7 +188,7 @@ def test_simulated_log_replays_with_no_difference(tmp_path):
 def test_replay_finds_a_difference(tmp_path):
     """Replaying robot 1's inputs into a robot with a different seed must differ somewhere."""
     sc = short_case1("sim.duration=0.5")
-    from sim_backend.inprocess.world import run_once
+    from sim_backend.runs import run_once
 
     run_once(sc, 2, log_dir=tmp_path)
     lf = open_log(tmp_path / "robot1.mcap")

@@ -2,7 +2,8 @@
 
 import numpy as np
 
-from sim_backend.inprocess.world import World, run_once
+from sim_backend.inprocess.world import World
+from sim_backend.runs import run_once
 
 from .conftest import short_case1
 

@@ -1,4 +1,4 @@
-"""Trial logs: the MCAP writer, recovery of cut files, info and export (DESIGN.md section 7)."""
+"""Trial logs: the MCAP writer, recovery of cut files, info and export (docs/design.md section 7)."""
 
 from __future__ import annotations
 

@@ -11,7 +11,7 @@ used it, and y_i, z_i the formation errors sum_j a_ij((x_j - d_j) - (x_i - d_i))
 sum_j a_ij(v_j - v_i) (j = 0 the leader) computed from the last broadcast states at t_s.
 
 Rule ``literal`` is (17) as written. Once the team has converged y_i, z_i -> 0, the
-threshold vanishes and (17) fires at almost every step (25-60 % in DESIGN.md's measurement);
+threshold vanishes and (17) fires at almost every step (25-60 % in docs/design.md's measurement);
 rule ``floor`` subtracts a constant epsilon, a standard variant in the event-triggered
 literature. ``min_interval`` enforces a minimum inter-event time (a real radio needs one),
 ``heartbeat`` a maximum one (neighbours time out otherwise).

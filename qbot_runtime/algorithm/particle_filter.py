@@ -9,7 +9,7 @@ For each signal reading o_r(i, t) taken at the robot's hand position x_i(t):
     p_s(i, t) = sum_m p'_m / N                                            (14)
 
 The source is static, so a filter that resamples every 1 ms step with no process noise
-collapses onto a few particles (DESIGN.md section 4). :class:`ParticleFilter` therefore
+collapses onto a few particles (docs/design.md section 4). :class:`ParticleFilter` therefore
 keeps log-weights across readings (sequential importance sampling), resamples only when the
 effective sample size drops below ``resample_threshold x N``, and roughens the resampled
 cloud (Gordon, Salmond, Smith 1993): a gaussian jitter of sigma_k = K E_k N^(-1/2) per axis,

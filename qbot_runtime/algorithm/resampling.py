@@ -1,6 +1,6 @@
 """Particle resamplers as pure functions ``(weights, rng) -> indexes``.
 
-Written here rather than taken from ``filterpy.monte_carlo`` for two reasons (DESIGN.md
+Written here rather than taken from ``filterpy.monte_carlo`` for two reasons (docs/design.md
 section 4): filterpy draws from numpy's global random state, and its systematic and
 stratified resamplers search a cumulative sum that can round to slightly below 1, so a
 position near 1 can index one past the end. Here every draw comes from the generator

@@ -30,6 +30,7 @@ import numpy as np
 
 from qbot_runtime.config.scenario import Scenario
 from qbot_runtime.algorithm.consensus import consensus_control, formation_errors
+from qbot_runtime.algorithm.fusion import fuse_robot
 from qbot_runtime.algorithm.event_trigger import EventTrigger
 from qbot_runtime.algorithm.graph import leader_matrix, spectral_norm
 from qbot_runtime.algorithm.kinematics import force_torque, hand_position, hand_velocity, wheel_torques
@@ -189,9 +190,7 @@ class RobotCore:
             self._u_senders = senders
             self._u_dirty = True
         # (15) with a_ii = 1 (include_self) over the robots heard within range
-        est = [p_s] if self.sc.fusion.include_self or not linked else []
-        est += [n.msg.estimate for n in linked]
-        fused = np.mean(np.asarray(est, float), axis=0)
+        fused = fuse_robot(p_s, [n.msg.estimate for n in linked], self.sc.fusion.include_self)
 
         if self.informed:
             if self.leader is None:  # x_0(0): where the formation puts the leader
@@ -257,7 +256,7 @@ class RobotCore:
         return tl, tr, False, False
 
     def hold_torques(self) -> tuple[float, float]:
-        """The torques of "hold" (DESIGN.md section 7): no new hand acceleration, u = 0."""
+        """The torques of "hold" (docs/design.md section 7): no new hand acceleration, u = 0."""
         if self.state is None:
             return 0.0, 0.0
         tl, tr, _, _ = self.torques((0.0, 0.0), self.state)

@@ -1,4 +1,4 @@
-"""Signed MAVLink 2 state packets: the radio codec of real robots (DESIGN.md section 5).
+"""Signed MAVLink 2 state packets: the radio codec of real robots (docs/design.md section 5).
 
 :class:`MavlinkCodec` turns a :class:`~qbot_runtime.comm.packets.StateMessage` into one
 MAVLink 2 frame of the project dialect ``dialects/qbot.xml`` and back; it is the codec

@@ -11,7 +11,7 @@ was out of earshot for 128 packets or more: that state is taken (a resync, count
 enough to expire the entry also resets its sequence tracking.
 
 With ``timeout_s > 0`` a neighbour not heard for longer than the timeout is removed by
-:meth:`NeighbourTable.expire` (DESIGN.md section 7: it leaves the graph); 0 means never.
+:meth:`NeighbourTable.expire` (docs/design.md section 7: it leaves the graph); 0 means never.
 Pure computation, no I/O, no clock of its own: every method that needs the time takes ``now``.
 """
 

@@ -5,7 +5,7 @@ below; :func:`load_scenario` validates it strictly (wrong type, missing or unkno
 :class:`~qbot_runtime.errors.ConfigError` naming the file, the key and the reason).
 ``qbot config-keys`` prints every key with its default and its documentation line.
 
-The decisions that the paper leaves open (DESIGN.md section 4) are keys here, with the
+The decisions that the paper leaves open (docs/design.md section 4) are keys here, with the
 reading we chose as the default:
 
 ==========================  ===========================================================
@@ -33,7 +33,6 @@ from typing import Literal
 import yaml
 
 from qbot_runtime.errors import ConfigError
-from qbot_runtime.runtime.failsafe import FailsafeConfig
 from qbot_runtime.config.schema import apply_override, build, key, non_negative, positive, probability
 
 Vec2 = tuple[float, float]
@@ -42,6 +41,47 @@ Vec2 = tuple[float, float]
 MIN_DT, MAX_DT = 1e-5, 0.1  #: s; the loop period a robot and the simulator accept
 MAX_STEPS = 1e9  #: steps of one run (duration / dt)
 MAX_PARTICLES = 100_000_000  #: N; memory decides below that (qbot_runtime.config.limits)
+
+
+def seconds(hi: float, lo: float | None = None):
+    """A check for a duration key: in (0, hi], or [lo, hi] when ``lo`` is given."""
+    if lo is None:
+        return lambda v: 0 < v <= hi
+    return lambda v: lo <= v <= hi
+
+
+@dataclass(frozen=True)
+class FailsafeConfig:
+    """Section ``failsafe`` of a scenario."""
+
+    mocap_stale: float = key(0.05, "a pose older than this (s) is stale: HOLD at once (no new acceleration)", (seconds(10), "must be in (0, 10] s"))
+    mocap_timeout: float = key(0.5, "no valid pose for this long (s): STOP, wheels commanded to zero", (seconds(60), "must be in (0, 60] s"))
+    signal_timeout: float = key(1.0, "no signal sample for this long (s): HOLD until one arrives", (seconds(60), "must be in (0, 60] s"))
+    watchdog_timeout: float = key(0.2, "the control loop silent for this long (s): the watchdog stops the base", (seconds(10), "must be in (0, 10] s"))
+    geofence_margin: float = key(0.5, "STOP when the pose leaves the arena grown by this margin, m", (lambda v: 0 <= v <= 100, "must be in [0, 100] m"))
+    start_mode: Literal["run", "stop"] = key("run", "'run', or 'stop': wait for the operator's restart before moving")
+    hold_timeout: float = key(3.0, "a HOLD (u = 0: the robot keeps its velocity) that lasts this long (s) becomes a STOP; the wait for a first pose excepted", (seconds(3600), "must be in (0, 3600] s"))
+    base_timeout: float = key(0.5, "no feedback from the base for this long (s), once it has reported: STOP", (seconds(60), "must be in (0, 60] s"))
+    log_error: Literal["hold", "stop", "run"] = key("hold", "when the trial log cannot be written (disk full, I/O error): 'hold', 'stop', or 'run' on unlogged")
+    guard: bool = key(True, "qbot run hands the base's serial port to a guard process that stops the wheels when the run's process freezes or dies")
+    guard_timeout: float = key(0.2, "the guard stops the wheels when no set-point came for this long (s) while they move", (seconds(10, 0.02), "must be in [0.02, 10] s"))
+    reopen_backoff: float = key(0.1, "first wait (s) before reopening a lost device; doubled after each failed try", (seconds(60), "must be in (0, 60] s"))
+    reopen_max: float = key(5.0, "longest wait (s) between two tries to reopen a lost device", (seconds(600), "must be in (0, 600] s"))
+    signal_min: float | None = key(None, "readings below this are invalid samples, not filter inputs; null: derived from the field over the arena")
+    signal_max: float | None = key(None, "readings above this are invalid samples, not filter inputs; null: derived from the field over the arena")
+
+    def validate(self):
+        if not self.mocap_stale < self.mocap_timeout:
+            return "mocap_stale", "must be less than failsafe.mocap_timeout"
+        if not self.reopen_backoff <= self.reopen_max:
+            return "reopen_backoff", "must be at most failsafe.reopen_max"
+        for name in ("signal_min", "signal_max"):
+            v = getattr(self, name)
+            if v is not None and not math.isfinite(v):
+                return name, "must be a finite number or null"
+        if self.signal_min is not None and self.signal_max is not None and not self.signal_min < self.signal_max:
+            return "signal_min", "must be less than failsafe.signal_max"
+        return None
 
 
 @dataclass(frozen=True)
@@ -218,7 +258,7 @@ class Scenario:
     mocap: MocapSection = key(MocapSection(), "pose source (simulated OptiTrack)")
     sensor: SensorSection = key(SensorSection(), "signal sensor")
     estimator: EstimatorSection = key(EstimatorSection(), "robot state from mocap and wheels")
-    failsafe: FailsafeConfig = key(FailsafeConfig(), "RUN/HOLD/STOP timeouts and the geofence (DESIGN.md section 7)")
+    failsafe: FailsafeConfig = key(FailsafeConfig(), "RUN/HOLD/STOP timeouts and the geofence (docs/design.md section 7)")
     paper_table_name: str = key("", "which paper table `paper_table` reproduces, e.g. 'Table 3'")
     paper_table: list[PaperRow] = key([], "the paper's reported results, printed beside ours")
 

@@ -1,4 +1,4 @@
-"""The failsafe state machine and the control-loop watchdog (DESIGN.md section 7).
+"""The failsafe state machine and the control-loop watchdog (docs/design.md section 7).
 
 :class:`Failsafe` is a pure function of what the loop saw and the clock: each tick the
 caller builds an :class:`Observation` (pose age and tracking flag, position, arena, signal
@@ -75,7 +75,7 @@ never "silent").
 
 Why the default timeouts: a 120 Hz OptiTrack stream gives a frame every 8.3 ms; 50 ms is
 six frames lost in a row, beyond the jitter of a healthy stream, so the pose is no longer
-trusted for new acceleration. 0.5 s is the DESIGN's wheel stop. A missing signal sample only
+trusted for new acceleration. 0.5 s is the wheel stop of docs/design.md section 7. A missing signal sample only
 makes the particle filter skip its update and keep its estimate, so short gaps are harmless;
 one second (a thousand samples at 1 kHz, ten at a slow 10 Hz sensor) without any reading
 means the sensor is gone rather than late, and the robot should stop chasing an estimate
@@ -98,18 +98,11 @@ import enum
 import math
 import threading
 from dataclasses import dataclass
-from typing import Callable, Iterable, Literal
+from typing import Callable, Iterable
 
 from qbot_runtime.runtime.clocks import MonotonicClock
 from qbot_runtime.ports import Clock
-from qbot_runtime.config.schema import key
-
-
-def seconds(hi: float, lo: float | None = None):
-    """A check for a duration key: in (0, hi], or [lo, hi] when ``lo`` is given."""
-    if lo is None:
-        return lambda v: 0 < v <= hi
-    return lambda v: lo <= v <= hi
+from qbot_runtime.config.scenario import FailsafeConfig  # noqa: F401 - the section, re-exported
 
 
 class Mode(enum.Enum):
@@ -154,40 +147,6 @@ HOLD_CAUSES = frozenset({Cause.MOCAP_LOST, Cause.MOCAP_STALE, Cause.TRACKING_INV
 LOST_CAUSES = {"mocap": Cause.MOCAP_LOST, "sensor": Cause.SENSOR_LOST, "radio": Cause.RADIO_LOST,
                "base": Cause.BASE_LOST}
 _RANK = {c: i for i, c in enumerate(Cause)}  # the order of the rule table
-
-
-@dataclass(frozen=True)
-class FailsafeConfig:
-    """Section ``failsafe`` of a scenario."""
-
-    mocap_stale: float = key(0.05, "a pose older than this (s) is stale: HOLD at once (no new acceleration)", (seconds(10), "must be in (0, 10] s"))
-    mocap_timeout: float = key(0.5, "no valid pose for this long (s): STOP, wheels commanded to zero", (seconds(60), "must be in (0, 60] s"))
-    signal_timeout: float = key(1.0, "no signal sample for this long (s): HOLD until one arrives", (seconds(60), "must be in (0, 60] s"))
-    watchdog_timeout: float = key(0.2, "the control loop silent for this long (s): the watchdog stops the base", (seconds(10), "must be in (0, 10] s"))
-    geofence_margin: float = key(0.5, "STOP when the pose leaves the arena grown by this margin, m", (lambda v: 0 <= v <= 100, "must be in [0, 100] m"))
-    start_mode: Literal["run", "stop"] = key("run", "'run', or 'stop': wait for the operator's restart before moving")
-    hold_timeout: float = key(3.0, "a HOLD (u = 0: the robot keeps its velocity) that lasts this long (s) becomes a STOP; the wait for a first pose excepted", (seconds(3600), "must be in (0, 3600] s"))
-    base_timeout: float = key(0.5, "no feedback from the base for this long (s), once it has reported: STOP", (seconds(60), "must be in (0, 60] s"))
-    log_error: Literal["hold", "stop", "run"] = key("hold", "when the trial log cannot be written (disk full, I/O error): 'hold', 'stop', or 'run' on unlogged")
-    guard: bool = key(True, "qbot run hands the base's serial port to a guard process that stops the wheels when the run's process freezes or dies")
-    guard_timeout: float = key(0.2, "the guard stops the wheels when no set-point came for this long (s) while they move", (seconds(10, 0.02), "must be in [0.02, 10] s"))
-    reopen_backoff: float = key(0.1, "first wait (s) before reopening a lost device; doubled after each failed try", (seconds(60), "must be in (0, 60] s"))
-    reopen_max: float = key(5.0, "longest wait (s) between two tries to reopen a lost device", (seconds(600), "must be in (0, 600] s"))
-    signal_min: float | None = key(None, "readings below this are invalid samples, not filter inputs; null: derived from the field over the arena")
-    signal_max: float | None = key(None, "readings above this are invalid samples, not filter inputs; null: derived from the field over the arena")
-
-    def validate(self):
-        if not self.mocap_stale < self.mocap_timeout:
-            return "mocap_stale", "must be less than failsafe.mocap_timeout"
-        if not self.reopen_backoff <= self.reopen_max:
-            return "reopen_backoff", "must be at most failsafe.reopen_max"
-        for name in ("signal_min", "signal_max"):
-            v = getattr(self, name)
-            if v is not None and not math.isfinite(v):
-                return name, "must be a finite number or null"
-        if self.signal_min is not None and self.signal_max is not None and not self.signal_min < self.signal_max:
-            return "signal_min", "must be less than failsafe.signal_max"
-        return None
 
 
 @dataclass(frozen=True)

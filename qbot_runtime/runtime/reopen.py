@@ -143,6 +143,13 @@ class Reopening:
         if not lost:
             dev.close()
 
+    def info(self) -> dict:
+        """The device's own report, and how often it was lost and reopened."""
+        dev = self._dev
+        out = dict(dev.info()) if hasattr(dev, "info") else {}
+        out.update(lost=self.lost, losses=self.losses, reopens=self.reopens)
+        return out
+
     def __getattr__(self, name):
         # counters, info() and driver-specific attributes of the current device
         if name.startswith("_"):

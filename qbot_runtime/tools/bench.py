@@ -323,15 +323,12 @@ def _measure_baseline(spec: dict) -> dict:
 
 def _backend(name: str):
     """The simulator class of a SIL backend, or None if it cannot be imported."""
-    if name == "world":
-        from sim_backend.inprocess.world import World
+    from qbot_runtime.registry import resolve
 
-        return World
     try:
-        from sim_backend.batch.batch_world import BatchWorld
+        return resolve("sim.world" if name == "world" else "sim.batch_world")
     except ImportError:
         return None
-    return BatchWorld
 
 
 def _measure_sil(spec: dict) -> dict:

@@ -199,27 +199,14 @@ def _simulate(sc: Scenario, seeds: list[int], jobs: int, quiet: bool, log_root: 
                     bar.refresh()
                 results.append(run_once(sc, seed, progress, _log_dir(log_root, seed)))
         return results
-    from concurrent.futures import ProcessPoolExecutor, as_completed
+    from qbot_runtime.tools.jobs import pool_map
 
-    with ProcessPoolExecutor(max_workers=jobs, initializer=_one_thread_per_job) as pool:
-        futures = {pool.submit(_run_one, (sc, seed, _log_dir(log_root, seed))): seed for seed in seeds}
-        by_seed = {}
-        with tqdm(total=len(seeds), desc=f"{sc.name} ({jobs} jobs)", unit="run", disable=quiet) as bar:
-            for fut in as_completed(futures):
-                by_seed[futures[fut]] = fut.result()
-                bar.update(1)
+    by_seed = {}
+    with tqdm(total=len(seeds), desc=f"{sc.name} ({jobs} jobs)", unit="run", disable=quiet) as bar:
+        for seed, result in pool_map(_run_one, seeds, jobs, args=lambda s: ((sc, s, _log_dir(log_root, s)),)):
+            by_seed[seed] = result
+            bar.update(1)
     return [by_seed[s] for s in seeds]
-
-
-def _one_thread_per_job() -> None:
-    """Pool initializer: one thread per job process (the batch world would use every core)."""
-    from qbot_runtime.registry import resolve
-
-    try:
-        set_default_threads = resolve("sim.set_default_threads")
-    except ImportError:  # pragma: no cover - the simulator is not installed
-        return
-    set_default_threads(1)
 
 
 def _log_dir(root: Path | None, seed: int) -> Path | None:

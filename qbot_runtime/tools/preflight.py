@@ -230,7 +230,7 @@ def run_preflight(rc: RobotConfig, wait_s: float = 2.0, listen_s: float | None =
                 live = _probe(kind, dev, rc, wait_s)
                 if kind in ("sensor", "base"):
                     time.sleep(min(wait_s, 0.3))  # let the driver measure its rates
-                info = dict(dev.info()) if hasattr(dev, "info") else {}
+                info = dict(dev.info())
                 info.update(live)
                 ok = True
                 problem = ""

@@ -51,6 +51,7 @@ from typing import Any, Callable, Iterable, Iterator
 
 from qbot_runtime.config.scenario import Scenario, load_scenario
 from qbot_runtime.config.limits import check_memory
+from qbot_runtime.tools.jobs import one_thread_per_job, pool_map
 from qbot_runtime.errors import ConfigError
 from qbot_runtime.algorithm.metrics import RobotSummary, summarise
 from qbot_runtime.config.schema import to_data
@@ -263,9 +264,7 @@ def _run_task_one_thread(scenario: Scenario, seed: int) -> dict:
     """_run_task on a cluster worker: the worker's threads run tasks side by side, so each
     simulation keeps to one thread (the batch world would otherwise use every core); the
     default is set for the worker thread running the task only."""
-    from qbot_runtime.tools.cli import _one_thread_per_job
-
-    _one_thread_per_job()
+    one_thread_per_job()
     return _run_task(scenario, seed)
 
 
@@ -275,21 +274,7 @@ def _inline(tasks: list[_Task]) -> Iterator[tuple[_Task, dict]]:
 
 
 def _local_pool(tasks: list[_Task], jobs: int) -> Iterator[tuple[_Task, dict]]:
-    import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor, as_completed
-
-    from qbot_runtime.tools.cli import _one_thread_per_job
-
-    pool = ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn"),
-                               initializer=_one_thread_per_job)
-    finished = False
-    try:
-        futures = {pool.submit(_run_task, t.scenario, t.seed): t for t in tasks}
-        for fut in as_completed(futures):
-            yield futures[fut], fut.result()
-        finished = True
-    finally:  # on Ctrl-C, an error or close(): drop what has not started, do not wait
-        pool.shutdown(wait=finished, cancel_futures=True)
+    return pool_map(_run_task, tasks, jobs, args=lambda t: (t.scenario, t.seed))
 
 
 def _dask(tasks: list[_Task], scheduler) -> Iterator[tuple[_Task, dict]]:

@@ -88,7 +88,7 @@ from sim_backend.batch import batch_kernels as K
 from sim_backend.batch.row_threads import RowThreads
 from sim_backend.batch.row_threads import available_cores as n_cores
 from sim_backend.dynamics import QbotBody
-from sim_backend.inprocess.world import RunResult
+from sim_backend.results import RunResult
 
 _RATE_EPS = 1e-9
 _SENSOR_BLOCK = 1024  #: sensor noise is drawn this many ticks ahead (a generator used only by it)

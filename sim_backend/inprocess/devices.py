@@ -139,7 +139,7 @@ class SimRadioChannel:
     the order in which the world steps the robots does not matter.
     """
 
-    MAX_PAYLOAD = 84  # one unfragmented Zigbee broadcast (DESIGN.md section 6)
+    MAX_PAYLOAD = 84  # one unfragmented Zigbee broadcast (docs/design.md section 6)
 
     def __init__(self, clock: SimClock, comm_range: float, loss: float, latency: float,
                  rng: np.random.Generator):

@@ -14,7 +14,6 @@ from __future__ import annotations
 import math
 import time
 from pathlib import Path
-from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -29,36 +28,11 @@ from qbot_runtime.algorithm.signal_model import SignalModel
 
 from sim_backend.inprocess.devices import SimClock, SimMocap, SimMotorBase, SimRadioChannel, SimSignalSensor
 from sim_backend.dynamics import QbotBody
+from sim_backend.results import RunResult
 
 
 #: simulated runs sign their packets as if they started at 2026-01-01 00:00 UTC
 SIM_SIGNING_START = SIGNING_EPOCH + 11 * 365.25 * 86400.0
-
-
-@dataclass
-class RunResult:
-    """What one seeded run produced: the paper's metrics and the recorded trajectories."""
-
-    seed: int
-    ids: list[int]
-    fre: list[float]  #: (36), %, per robot
-    le: list[float]  #: (37) at the end of the run, m, per robot
-    events: list[int]
-    samples: list[int]
-    wall_s: float
-    t: np.ndarray = field(repr=False)  #: (K,) recorded times
-    body: np.ndarray = field(repr=False)  #: (n, K, 3) centre x, y, theta
-    hand: np.ndarray = field(repr=False)  #: (n, K, 2)
-    fused: np.ndarray = field(repr=False)  #: (n, K, 2) p'_s
-    leader: np.ndarray = field(repr=False)  #: (n, K, 2) NaN where the robot hosts none
-    le_t: np.ndarray = field(repr=False)  #: (n, K) LE_i(t)
-    counters: dict = field(default_factory=dict)
-
-    def start_distance(self, source) -> np.ndarray:
-        return np.linalg.norm(self.hand[:, 0, :] - np.asarray(source), axis=1)
-
-    def end_distance(self, source) -> np.ndarray:
-        return np.linalg.norm(self.hand[:, -1, :] - np.asarray(source), axis=1)
 
 
 class World:
@@ -198,26 +172,3 @@ class World:
     def _observe(self):
         """The state at the end of the run, without stepping (the last recorded sample)."""
         return self.last_outputs
-
-
-def run_once(scenario: Scenario, seed: int, progress=None, log_dir=None) -> RunResult:
-    """One seeded run of a scenario; with ``log_dir``, one trial log per robot in it.
-
-    ``sim.backend`` picks the simulator: the vectorised :class:`~sim_backend.batch.batch_world.BatchWorld`
-    (``auto`` when the scenario allows it and no logs are asked for) or :class:`World`.
-    """
-    from qbot_runtime.errors import ConfigError
-
-    from sim_backend.batch.batch_world import run_batch, supports
-
-    backend = scenario.sim.backend
-    if backend != "world":
-        ok, why = supports(scenario)
-        if backend == "batch" and not ok:
-            raise ConfigError(f"sim.backend 'batch' cannot run this scenario: {why}", key="sim.backend")
-        if backend == "batch" and log_dir is not None:
-            raise ConfigError("sim.backend 'batch' writes no trial logs; use 'world' or 'auto' with --log",
-                              key="sim.backend")
-        if ok and log_dir is None:
-            return run_batch(scenario, seed, progress)  # its helper threads stop at the end
-    return World(scenario, seed, log_dir).run(progress)

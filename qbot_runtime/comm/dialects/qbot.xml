@@ -1,6 +1,6 @@
 <?xml version="1.0"?>
 <mavlink>
-  <!-- qbot-runtime state packets (DESIGN.md section 5).                          -->
+  <!-- qbot-runtime state packets (docs/design.md section 5).                          -->
   <!-- A minimal private dialect: it includes nothing, not even common.xml, since  -->
   <!-- the robots exchange one message only. Message id 42100 lies outside every   -->
   <!-- range allocated in pymavlink's all.xml (icarous ends at 42099).             -->

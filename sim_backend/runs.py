@@ -1,0 +1,35 @@
+"""One seeded run of a scenario, by the simulator that can run it (``sim.backend``).
+
+The in-process simulators do not know each other: this module picks between the lock-step
+:class:`~sim_backend.inprocess.world.World` and the vectorised
+:class:`~sim_backend.batch.batch_world.BatchWorld`. ``qbot sim`` and ``qbot sweep`` find
+:func:`run_once` through :mod:`qbot_runtime.registry`.
+"""
+
+from __future__ import annotations
+
+from qbot_runtime.config.scenario import Scenario
+from qbot_runtime.errors import ConfigError
+
+from sim_backend.batch.batch_world import run_batch, supports
+from sim_backend.inprocess.world import World
+from sim_backend.results import RunResult
+
+
+def run_once(scenario: Scenario, seed: int, progress=None, log_dir=None) -> RunResult:
+    """One seeded run of a scenario; with ``log_dir``, one trial log per robot in it.
+
+    ``sim.backend`` picks the simulator: the vectorised :class:`~sim_backend.batch.batch_world.BatchWorld`
+    (``auto`` when the scenario allows it and no logs are asked for) or :class:`World`.
+    """
+    backend = scenario.sim.backend
+    if backend != "world":
+        ok, why = supports(scenario)
+        if backend == "batch" and not ok:
+            raise ConfigError(f"sim.backend 'batch' cannot run this scenario: {why}", key="sim.backend")
+        if backend == "batch" and log_dir is not None:
+            raise ConfigError("sim.backend 'batch' writes no trial logs; use 'world' or 'auto' with --log",
+                              key="sim.backend")
+        if ok and log_dir is None:
+            return run_batch(scenario, seed, progress)  # its helper threads stop at the end
+    return World(scenario, seed, log_dir).run(progress)
