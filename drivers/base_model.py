@@ -62,6 +62,7 @@ from typing import Callable
 
 import serial
 
+from qbot_runtime.clocks import MonotonicClock
 from qbot_runtime.config.scenario import RobotModelSection
 from qbot_runtime.device_url import DeviceURL
 from qbot_runtime.errors import DeviceInitError, DeviceIOError
@@ -70,18 +71,6 @@ from qbot_runtime.ports import Clock, MotorBase, WheelSpeeds
 
 from .serial_link import close_serial, open_serial
 
-
-
-class MonotonicClock(Clock):
-    """The default clock: ``time.monotonic``."""
-
-    def now(self) -> float:
-        return time.monotonic()
-
-    def sleep_until(self, deadline: float) -> None:
-        delay = deadline - time.monotonic()
-        if delay > 0:
-            time.sleep(delay)
 
 
 @dataclass(frozen=True)

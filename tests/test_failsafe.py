@@ -14,7 +14,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from qbot_runtime.runtime.clocks import FakeClock
+from qbot_runtime.clocks import FakeClock
 from qbot_runtime.errors import ConfigError
 from qbot_runtime.runtime.failsafe import (
     Cause,

@@ -13,7 +13,7 @@ PACKAGES = ("qbot_runtime", "sim_backend", "drivers")
 
 #: lowest first; a module may import its own layer and the ones before it
 QBOT_LAYERS = [
-    {"qbot_runtime", "qbot_runtime.errors", "qbot_runtime.ports", "qbot_runtime.registry",
+    {"qbot_runtime", "qbot_runtime.errors", "qbot_runtime.ports", "qbot_runtime.clocks", "qbot_runtime.registry",
      "qbot_runtime.device_url"},
     {"qbot_runtime.config"},
     {"qbot_runtime.comm"},

@@ -13,7 +13,7 @@ import threading
 import numpy as np
 import pytest
 
-from qbot_runtime.runtime.clocks import FakeClock, MonotonicClock
+from qbot_runtime.clocks import FakeClock, MonotonicClock
 from qbot_runtime.runtime.failsafe import Mode
 from qbot_runtime.runtime.loop import FixedRateLoop, StageTimer, pin_cpus, status_line, try_realtime
 from qbot_runtime.ports import Clock

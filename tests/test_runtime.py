@@ -14,7 +14,7 @@ from qbot_runtime.tools.cli import main
 from qbot_runtime.runtime.failsafe import Mode, Watchdog
 from qbot_runtime.logs.log_reader import log_info, open_log
 from qbot_runtime.runtime.loop import FixedRateLoop
-from qbot_runtime.runtime.clocks import MonotonicClock
+from qbot_runtime.clocks import MonotonicClock
 from qbot_runtime.ports import PoseSample
 from qbot_runtime.tools.replay import replay
 from qbot_runtime.algorithm.robot import RobotCore

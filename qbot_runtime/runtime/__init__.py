@@ -3,7 +3,6 @@
 ``node``           a :class:`RobotCore` wired to its ports (sense, act, the radio budget)
 ``failsafe``       the RUN / HOLD / STOP machine and the watchdog thread
 ``loop``           the fixed-rate loop, its stage timer, the status line, real-time knobs
-``clocks``         the monotonic clock and a fake one for tests
 ``reopen``         devices that fail are closed and reopened with back-off
 ``robot_runtime``  ``qbot run``: open, loop, supervise, log, close
 

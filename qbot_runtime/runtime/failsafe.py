@@ -100,7 +100,7 @@ import threading
 from dataclasses import dataclass
 from typing import Callable, Iterable
 
-from qbot_runtime.runtime.clocks import MonotonicClock
+from qbot_runtime.clocks import MonotonicClock
 from qbot_runtime.ports import Clock
 from qbot_runtime.config.scenario import FailsafeConfig  # noqa: F401 - the section, re-exported
 
@@ -422,7 +422,7 @@ class Watchdog:
         called from the watchdog thread, once per stall (e.g. ``base.stop``). An exception
         from it is counted in :attr:`errors` and does not stop the watchdog.
     clock
-        the clock kicks and stalls are measured on; a :class:`~qbot_runtime.runtime.clocks.MonotonicClock`
+        the clock kicks and stalls are measured on; a :class:`~qbot_runtime.clocks.MonotonicClock`
         when None.
     poll
         seconds between two checks of the thread (default ``timeout / 4``).

@@ -115,7 +115,7 @@ class FixedRateLoop:
     rate_hz
         the loop rate.
     clock
-        the clock to read and sleep on (:class:`~qbot_runtime.runtime.clocks.FakeClock` in tests).
+        the clock to read and sleep on (:class:`~qbot_runtime.clocks.FakeClock` in tests).
     tick
         ``tick(k, t_k)`` with the deadline's index and its scheduled time; return ``False``
         to stop the loop.

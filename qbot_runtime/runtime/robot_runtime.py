@@ -47,7 +47,7 @@ from pathlib import Path
 
 import numpy as np
 
-from qbot_runtime.runtime.clocks import MonotonicClock
+from qbot_runtime.clocks import MonotonicClock
 from qbot_runtime.device_url import driver_class, open_base, open_device, parse_url
 from qbot_runtime.errors import ConfigError, QbotError
 from qbot_runtime.runtime.failsafe import LOST_CAUSES, Failsafe, Mode, Observation, Watchdog, command_for
