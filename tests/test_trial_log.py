@@ -22,7 +22,8 @@ from hypothesis import strategies as st
 from mcap.reader import make_reader
 
 from qbot_runtime.errors import ConfigError, QbotError
-from qbot_runtime.logs.log_reader import export, format_export, format_info, log_info, open_log
+from qbot_runtime.logs.export import export, format_export
+from qbot_runtime.logs.log_reader import format_info, log_info, open_log
 from qbot_runtime.logs.trial_log import TrialLog, encode_message
 
 ROOT = Path(__file__).resolve().parents[1]

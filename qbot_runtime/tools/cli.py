@@ -371,7 +371,8 @@ def format_faults(faults: dict) -> list[str]:
 
 
 def cmd_log(args) -> int:
-    from qbot_runtime.logs.log_reader import export, format_export, format_info, log_info
+    from qbot_runtime.logs.export import export, format_export
+    from qbot_runtime.logs.log_reader import format_info, log_info
 
     if args.log_command == "info":
         print(format_info(log_info(args.file)))
