@@ -40,7 +40,7 @@ def _compare_ticks(sc, seed, ticks, tol=1e-6, out=None):
             worst = max(worst, float(np.max(np.abs(ref - got))))
         assert worst <= tol, f"tick {k}: max difference {worst}"
         # ||M|| of (17) on each robot's view: the same matrix, so the same bits
-        m_world = [nd.core._m_value for nd in w.nodes]
+        m_world = [nd.core.m_norm for nd in w.nodes]
         assert m_world == b.m_norm.tolist(), f"tick {k}: ||M|| {m_world} against {b.m_norm.tolist()}"
         # g_i itself goes through math.hypot (Python's) here and libm's hypot there
         np.testing.assert_allclose([o.g for o in outs], b.g, rtol=1e-12, atol=tol)

@@ -116,6 +116,7 @@ class RobotCore:
         self._m_cache: dict[bytes, float] = {}
         self._m_view: tuple | None = None
         self._m_value = 0.0
+        self.m_norm = 0.0  #: ||M|| of (17) on the last tick (trigger.m_norm when it is set)
         self.packets_ignored = 0
         self.state = None  #: the last estimated body state
         self.timer = None  #: optional stage timer: timer.mark(stage) when a stage ends
@@ -203,8 +204,9 @@ class RobotCore:
         a_i0 = 1.0 if self.informed else 0.0
         lx = self.leader.x if self.leader is not None else np.zeros(2)
         lv = self.leader.v if self.leader is not None else np.zeros(2)
+        self.m_norm = self._m_norm(x_i, linked)  #: ||M|| of (17) on this tick
         fire = self.trigger.decide(
-            t, self._m_norm(x_i, linked),
+            t, self.m_norm,
             self.x_hat - x_i, self.v_hat - v_i, a_i0,
             self.leader_hat[0] - lx, self.leader_hat[1] - lv, self.y, self.z, inp.may_broadcast)
         broadcast = None

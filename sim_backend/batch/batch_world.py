@@ -124,6 +124,11 @@ def _unsupported(sc: Scenario) -> tuple[str, str] | None:
     ticks = sc.radio.latency / dt
     if abs(ticks - round(ticks)) > 1e-6:
         return "radio.latency", f"{sc.radio.latency} s is not a whole number of ticks of {dt} s"
+    if sc.failsafe.start_mode != "run":
+        return "failsafe.start_mode", "the batch world runs no failsafe: the robots start in RUN"
+    if sc.radio.rx_budget is not None and sc.radio.rx_budget < len(sc.robots) - 1:
+        return "radio.rx_budget", (f"{sc.radio.rx_budget} frames a tick can drop frames of a team of "
+                                   f"{len(sc.robots)}; the batch world delivers every one")
     return None
 
 
