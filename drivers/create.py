@@ -45,6 +45,8 @@ from collections import deque
 from qbot_runtime.device_url import DeviceURL
 from qbot_runtime.errors import DeviceInitError
 
+from qbot_runtime.comm.framing import ResyncParser
+
 from .base_model import BaseLimits, SerialWheelLink, SpeedBase
 
 START, SAFE, FULL, DRIVE_DIRECT, SENSORS, STREAM, PAUSE_RESUME = 128, 131, 132, 145, 142, 148, 150
@@ -88,71 +90,32 @@ def stream_frame(values: dict[int, int]) -> bytes:
     return head + bytes([(-sum(head)) & 0xFF])
 
 
-class CreateStreamParser:
-    """Finds complete, checksummed stream frames carrying exactly ``ids`` in a byte stream.
+class CreateStreamParser(ResyncParser):
+    """Complete, checksummed stream frames carrying exactly ``ids`` (:mod:`qbot_runtime.comm.framing`).
 
-    Bytes accumulate in a buffer and only complete frames are parsed. A frame whose
-    length byte is not the one the requested ids imply, whose checksum fails or whose
-    packet ids differ from the request is rejected, and the search resumes one byte after
-    its header, so a good frame hidden behind garbage is still found.
+    A frame whose length byte is not the one the requested ids imply (``malformed``), whose
+    checksum fails (``bad_checksum``) or whose packet ids differ from the request
+    (``malformed``) is rejected, and the search resumes one byte after its header.
     """
 
-    MAX_BUFFER = 4096
+    HEADER = bytes([STREAM_HEADER])
+    head_bytes = 2
+    length_counter = "malformed"
 
     def __init__(self, ids):
+        super().__init__()
         self.ids = tuple(ids)
         self._fmts = [(i, struct.Struct(PACKETS[i])) for i in self.ids]
         self.n = sum(1 + f.size for _, f in self._fmts)
-        self._buf = bytearray()
-        self.frames = 0
-        self.bad_checksum = 0
-        self.malformed = 0
-        self.skipped_bytes = 0
 
-    @property
-    def errors(self) -> int:
-        return self.bad_checksum + self.malformed + self.skipped_bytes
+    def _frame_length(self, buf, i):
+        return self.n + 3 if buf[i + 1] == self.n else None
 
-    def feed(self, data: bytes) -> list[dict[int, int]]:
-        """Append ``data``; return the values of every complete valid frame, oldest first."""
-        buf = self._buf
-        buf += data
-        out = []
-        total = self.n + 3
-        while True:
-            start = buf.find(STREAM_HEADER)
-            if start < 0:
-                self.skipped_bytes += len(buf)
-                buf.clear()
-                break
-            if start:
-                self.skipped_bytes += start
-                del buf[:start]
-            if len(buf) < 2:
-                break
-            if buf[1] != self.n:
-                self.malformed += 1
-                del buf[:1]
-                continue
-            if len(buf) < total:
-                break
-            frame = bytes(buf[:total])
-            if sum(frame) & 0xFF:
-                self.bad_checksum += 1
-                del buf[:1]
-                continue
-            values = self._decode(frame[2:-1])
-            if values is None:
-                self.malformed += 1
-                del buf[:1]
-                continue
-            del buf[:total]
-            self.frames += 1
-            out.append(values)
-        if len(buf) > self.MAX_BUFFER:  # cannot happen with a one-byte-step search; a guard
-            self.skipped_bytes += len(buf)
-            buf.clear()
-        return out
+    def _check(self, frame: bytes):
+        if sum(frame) & 0xFF:
+            return "bad_checksum"
+        values = self._decode(frame[2:-1])
+        return "malformed" if values is None else values
 
     def _decode(self, body: bytes) -> dict[int, int] | None:
         values, pos = {}, 0

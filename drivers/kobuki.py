@@ -51,6 +51,8 @@ import struct
 from qbot_runtime.device_url import DeviceURL
 from qbot_runtime.errors import DeviceInitError
 
+from qbot_runtime.comm.framing import ResyncParser
+
 from .base_model import BaseLimits, SerialWheelLink, SpeedBase
 
 HEADER = b"\xaa\x55"
@@ -127,61 +129,29 @@ def sub_payloads(payload: bytes) -> list[tuple[int, bytes]] | None:
     return out or None
 
 
-class KobukiPacketParser:
-    """Finds complete, checksummed, well-formed Kobuki packets in a byte stream.
+class KobukiPacketParser(ResyncParser):
+    """Complete, checksummed, well-formed Kobuki packets (:mod:`qbot_runtime.comm.framing`);
+    each packet comes out as its sub-payloads. A length below 3 or sub-payload lengths that
+    do not add up are ``malformed``; the search resumes one byte after the header."""
 
-    Returns each packet's sub-payloads. Bytes accumulate in a buffer and only complete
-    packets are parsed; on a failure the search resumes one byte after the header.
-    """
-
-    def __init__(self):
-        self._buf = bytearray()
-        self.packets = 0
-        self.bad_checksum = 0
-        self.malformed = 0
-        self.skipped_bytes = 0
+    HEADER = HEADER
+    head_bytes = 3
+    length_counter = "malformed"
 
     @property
-    def errors(self) -> int:
-        return self.bad_checksum + self.malformed + self.skipped_bytes
+    def packets(self) -> int:
+        return self.frames
 
-    def feed(self, data: bytes) -> list[list[tuple[int, bytes]]]:
-        buf = self._buf
-        buf += data
-        out = []
-        while True:
-            start = buf.find(HEADER)
-            if start < 0:
-                keep = 1 if buf[-1:] == HEADER[:1] else 0
-                self.skipped_bytes += len(buf) - keep
-                del buf[:len(buf) - keep]
-                break
-            if start:
-                self.skipped_bytes += start
-                del buf[:start]
-            if len(buf) < 3:
-                break
-            n = buf[2]
-            if n < 3:
-                self.malformed += 1
-                del buf[:1]
-                continue
-            if len(buf) < n + 4:
-                break
-            body = bytes(buf[2:n + 4])  # len, payload, checksum
-            if checksum(body):
-                self.bad_checksum += 1
-                del buf[:1]
-                continue
-            subs = sub_payloads(body[1:-1])
-            if subs is None:
-                self.malformed += 1
-                del buf[:1]
-                continue
-            del buf[:n + 4]
-            self.packets += 1
-            out.append(subs)
-        return out
+    def _frame_length(self, buf, i):
+        n = buf[i + 2]
+        return n + 4 if n >= 3 else None
+
+    def _check(self, frame: bytes):
+        body = frame[2:]  # len, payload, checksum
+        if checksum(body):
+            return "bad_checksum"
+        subs = sub_payloads(body[1:-1])
+        return "malformed" if subs is None else subs
 
 
 BAUDS = (9600, 19200, 38400, 57600, 115200, 230400)

@@ -46,6 +46,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, fields
 
+from qbot_runtime.comm.framing import ResyncParser
 from qbot_runtime.errors import PacketError
 
 START = 0x7E
@@ -374,6 +375,32 @@ class ParserCounters:
         return {f.name: getattr(self, f.name) for f in fields(self)}
 
 
+class _PlainFrames(ResyncParser):
+    """API mode 1 frames: ``0x7E``, a big-endian length, the frame data, the checksum; counted
+    into a :class:`ParserCounters` (skipped bytes as ``junk_bytes``)."""
+
+    HEADER = bytes([START])
+    head_bytes = 3
+
+    def __init__(self, counters: ParserCounters, max_length: int):
+        super().__init__()
+        self.counters, self.max_length = counters, max_length
+
+    def _count(self, counter: str, n: int = 1) -> None:
+        name = "junk_bytes" if counter == "skipped_bytes" else counter
+        setattr(self.counters, name, getattr(self.counters, name) + n)
+
+    def _frame_length(self, buf, i):
+        length = (buf[i + 1] << 8) | buf[i + 2]
+        return None if length == 0 or length > self.max_length else 3 + length + 1
+
+    def _check(self, frame: bytes):
+        body = frame[3:-1]
+        if (sum(body) + frame[-1]) & 0xFF != 0xFF:
+            return "bad_checksum"
+        return body
+
+
 class FrameParser:
     """Cut a byte stream into checked frame data, never raising on bad input.
 
@@ -394,14 +421,14 @@ class FrameParser:
         self.api_mode = api_mode
         self.max_length = int(max_length)
         self.counters = ParserCounters()
-        self._buf = bytearray()  # mode 1: raw bytes from the first unparsed one
+        self._plain = _PlainFrames(self.counters, self.max_length)  # mode 1
         self._frame = bytearray()  # mode 2: unescaped bytes after the delimiter
         self._in_frame = False
         self._escaped = False
 
     def reset(self) -> None:
         """Forget any partial frame (counters are kept)."""
-        self._buf.clear()
+        self._plain.reset()
         self._frame.clear()
         self._in_frame = self._escaped = False
 
@@ -411,39 +438,10 @@ class FrameParser:
             return []
         return self._feed_escaped(data) if self.api_mode == 2 else self._feed_plain(data)
 
-    # API mode 1: scan a buffer; after a bad frame resume at the byte after its delimiter.
+    # API mode 1: the shared resynchronising search (qbot_runtime.comm.framing); after a bad
+    # frame it resumes at the byte after its delimiter.
     def _feed_plain(self, data: bytes) -> list[bytes]:
-        buf, c, out = self._buf, self.counters, []
-        buf += data
-        i, n = 0, len(buf)
-        while i < n:
-            j = buf.find(START, i)
-            if j < 0:
-                c.junk_bytes += n - i
-                i = n
-                break
-            c.junk_bytes += j - i
-            i = j
-            if n - i < 3:
-                break
-            length = (buf[i + 1] << 8) | buf[i + 2]
-            if length == 0 or length > self.max_length:
-                c.bad_length += 1
-                i += 1
-                continue
-            end = i + 3 + length
-            if end >= n:  # checksum byte not here yet
-                break
-            body = bytes(buf[i + 3:end])
-            if (sum(body) + buf[end]) & 0xFF != 0xFF:
-                c.bad_checksum += 1
-                i += 1
-                continue
-            out.append(body)
-            c.frames += 1
-            i = end + 1
-        del buf[:i]
-        return out
+        return self._plain.feed(data)
 
     # API mode 2: byte state machine; a raw 0x7E always starts a new frame.
     def _feed_escaped(self, data: bytes) -> list[bytes]:
