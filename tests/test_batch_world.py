@@ -5,9 +5,9 @@ import dataclasses
 import numpy as np
 import pytest
 
-from qbot_runtime.config.scenario import RobotSection
+from qbot_runtime.config.scenario import RobotSection, grid_team
 from qbot_runtime.errors import ConfigError
-from sim_backend.batch.batch_world import BatchWorld, grid_team, run_batch, supports
+from sim_backend.batch.batch_world import BatchWorld, run_batch, supports
 from sim_backend.inprocess.world import World
 from sim_backend.runs import run_once
 

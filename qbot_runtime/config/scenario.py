@@ -337,3 +337,28 @@ def load_scenario(path: str | Path, overrides: list[str] | tuple[str, ...] = ())
     for assignment in overrides:
         apply_override(data, assignment, Scenario, source)
     return build(Scenario, data, "", source)
+
+
+def grid_team(scenario: Scenario, n: int, spacing: float = 1.0, cols: int | None = None) -> Scenario:
+    """``scenario`` with its team replaced by ``n`` robots on a grid, in formation.
+
+    Robot k (id k + 1) starts at the first robot's position plus (column, row) x ``spacing``
+    (``cols`` robots a row, by default the square root of n rounded up), with that as its
+    formation offset and the first robot's initial velocity: a team for benchmarks and
+    scaling tests. Raises ConfigError if the grid leaves the arena.
+    """
+    import dataclasses
+
+    if not 1 <= n <= 254:
+        raise ConfigError(f"a team of {n} robots: ids must fit in 1..254", key="robots")
+    first = scenario.robots[0]
+    cols = cols or math.ceil(math.sqrt(n))
+    robots = []
+    for k in range(n):
+        off = ((k % cols) * spacing, (k // cols) * spacing)
+        pos = (first.position[0] + off[0], first.position[1] + off[1])
+        if not scenario.arena.contains(pos):
+            raise ConfigError(f"robot {k + 1} would start at {list(pos)}, outside the arena",
+                              key=f"robots.{k}.position")
+        robots.append(RobotSection(id=k + 1, position=pos, velocity=tuple(first.velocity), offset=off))
+    return dataclasses.replace(scenario, robots=robots)

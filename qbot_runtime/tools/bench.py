@@ -169,22 +169,17 @@ def bench_scenario(robots: int, particles: int, duration: float = 1.0, dt: float
     1 m grid many pairs sit exactly 5 m apart, on the edge of the radio range, and their
     links flicker from tick to tick, which measures the flicker rather than the simulator.)
     """
-    from qbot_runtime.config.scenario import Scenario
+    from qbot_runtime.config.scenario import Scenario, grid_team
     from qbot_runtime.config.schema import build
 
-    cols = 10 if robots > 3 else 2
-    team = []
-    for k in range(robots):
-        col, row = k % cols, k // cols
-        if robots <= 3:  # case 1's L: (0, 0), (1, 0), (0, 1)
-            col, row = [(0, 0), (1, 0), (0, 1)][k]
-        step = 1.0 if robots <= 3 else 1.5
-        team.append({"id": k + 1, "position": [3.0 + step * col, 3.0 + step * row], "velocity": [0.1, 0.1],
-                     "offset": [step * col, step * row]})
+    l_shape = [(0, 0), (1, 0), (0, 1)]  # case 1's team
+    team = [{"id": k + 1, "position": [3.0 + c, 3.0 + r], "velocity": [0.1, 0.1], "offset": [float(c), float(r)]}
+            for k, (c, r) in enumerate(l_shape[:min(robots, 3)])]
     data = {"name": f"bench_{robots}x{particles}", "source": [15.0, 15.0], "robots": team,
             "sim": {"dt": dt, "duration": duration, "record_every": max(dt, 0.05)},
             "particle_filter": {"particles": particles}}
-    return build(Scenario, data, "", "bench")
+    sc = build(Scenario, data, "", "bench")
+    return sc if robots <= 3 else grid_team(sc, robots, spacing=1.5, cols=10)
 
 
 def _drive(steps: int, dt: float, speed: float = 0.5, start=(3.0, 3.0), heading=math.pi / 4):

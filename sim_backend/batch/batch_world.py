@@ -579,29 +579,3 @@ def run_batch(scenario: Scenario, seed: int, progress=None, noise_streams: str =
         return world.run(progress)
     finally:
         world.close()
-
-
-def grid_team(scenario: Scenario, n: int, spacing: float = 1.0) -> Scenario:
-    """``scenario`` with its team replaced by ``n`` robots on a square grid, in formation.
-
-    Robot k (id k + 1) starts at the first robot's position plus (column, row) x ``spacing``
-    with that as its formation offset and the first robot's initial velocity; a team for
-    benchmarks and scaling tests. Raises ConfigError if the grid leaves the arena.
-    """
-    import dataclasses
-
-    from qbot_runtime.config.scenario import RobotSection
-
-    if not 1 <= n <= 254:
-        raise ConfigError(f"a team of {n} robots: ids must fit in 1..254", key="robots")
-    first = scenario.robots[0]
-    cols = math.ceil(math.sqrt(n))
-    robots = []
-    for k in range(n):
-        off = ((k % cols) * spacing, (k // cols) * spacing)
-        pos = (first.position[0] + off[0], first.position[1] + off[1])
-        if not scenario.arena.contains(pos):
-            raise ConfigError(f"robot {k + 1} would start at {list(pos)}, outside the arena",
-                              key=f"robots.{k}.position")
-        robots.append(RobotSection(id=k + 1, position=pos, velocity=tuple(first.velocity), offset=off))
-    return dataclasses.replace(scenario, robots=robots)
