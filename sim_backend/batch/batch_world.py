@@ -71,7 +71,6 @@ from __future__ import annotations
 
 import math
 import threading
-import time
 
 import numpy as np
 
@@ -88,7 +87,7 @@ from sim_backend.batch import batch_kernels as K
 from sim_backend.batch.row_threads import RowThreads
 from sim_backend.batch.row_threads import available_cores as n_cores
 from sim_backend.dynamics import QbotBody
-from sim_backend.results import RunResult
+from sim_backend.results import RunResult, record_run
 
 _RATE_EPS = 1e-9
 _SENSOR_BLOCK = 1024  #: sensor noise is drawn this many ticks ahead (a generator used only by it)
@@ -513,43 +512,19 @@ class BatchWorld:
         return np.stack([b[:, 0] + L * np.cos(b[:, 2]), b[:, 1] + L * np.sin(b[:, 2])], axis=1)
 
     # -- a run ------------------------------------------------------------------------------------
+    def _sample(self, stepped: bool):
+        """(body, hand, fused, leader) now, for :func:`~sim_backend.results.record_run`."""
+        if not stepped:
+            return self.body[:, :3], self.body_hands(), None, None
+        return self.body[:, :3], self.body_hands(), self.fused, self.leader_positions()
+
     def run(self, progress=None) -> RunResult:
         """Run the scenario's duration, recording as World.run does."""
-        sc = self.sc
-        steps = sc.steps
-        stride = max(1, int(round(sc.sim.record_every / sc.sim.dt)))
         n = self.n
-        Kr = steps // stride + 1
-        rec_t = np.full(Kr, np.nan)
-        body = np.full((n, Kr, 3), np.nan)
-        hand = np.full((n, Kr, 2), np.nan)
-        fused = np.full((n, Kr, 2), np.nan)
-        leader = np.full((n, Kr, 2), np.nan)
-        have_out = False
-        wall0 = time.perf_counter()
-        row = 0
-        report_every = max(1, steps // 100)
-        for k in range(steps + 1):
-            if k < steps:
-                self.step()
-                have_out = True
-            if k % stride == 0 or k == steps:
-                if row >= Kr:
-                    row = Kr - 1
-                rec_t[row] = k * sc.sim.dt
-                body[:, row] = self.body[:, :3]
-                hand[:, row] = self.body_hands()
-                if have_out:
-                    fused[:, row] = self.fused
-                    leader[:, row] = self.leader_positions()
-                row += 1
-            if progress is not None and k % report_every == 0:
-                progress(k / steps)
-        keep = ~np.isnan(rec_t)
-        rec_t, body, hand, fused, leader = rec_t[keep], body[:, keep], hand[:, keep], fused[:, keep], leader[:, keep]
+        rec = record_run(self.sc, n, self.step, self._sample, progress)
         src = self.source
-        le_t = np.linalg.norm(fused - src, axis=2)
-        final = self.fused if have_out else np.full((n, 2), np.nan)
+        stepped = self.sc.steps > 0
+        final = self.fused if stepped else np.full((n, 2), np.nan)
         events = [int(e) for e in self.events]
         samples = [self.samples] * n
         return RunResult(
@@ -557,8 +532,7 @@ class BatchWorld:
             fre=[communication_frequency(e, s) for e, s in zip(events, samples)],
             le=[float(np.hypot(f[0] - src[0], f[1] - src[1])) for f in final],
             events=events, samples=samples,
-            wall_s=time.perf_counter() - wall0,
-            t=rec_t, body=body, hand=hand, fused=fused, leader=leader, le_t=le_t,
+            **rec,
             counters={
                 "pf_resamples": self.pf_resamples.tolist(),
                 "pf_reinitialisations": self.pf_reinitialisations.tolist(),

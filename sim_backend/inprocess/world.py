@@ -12,7 +12,6 @@ channel; the same seed gives the same run.
 from __future__ import annotations
 
 import math
-import time
 from pathlib import Path
 
 import numpy as np
@@ -28,7 +27,7 @@ from qbot_runtime.algorithm.signal_model import SignalModel
 
 from sim_backend.inprocess.devices import SimClock, SimMocap, SimMotorBase, SimRadioChannel, SimSignalSensor
 from sim_backend.dynamics import QbotBody
-from sim_backend.results import RunResult
+from sim_backend.results import RunResult, record_run
 
 
 #: simulated runs sign their packets as if they started at 2026-01-01 00:00 UTC
@@ -115,41 +114,11 @@ class World:
     def run(self, progress=None) -> RunResult:
         """Run the scenario's duration, recording every ``sim.record_every`` seconds."""
         sc = self.sc
-        steps = sc.steps
-        stride = max(1, int(round(sc.sim.record_every / sc.sim.dt)))
-        n = len(self.nodes)
-        K = steps // stride + 1
-        rec_t = np.full(K, np.nan)
-        body = np.full((n, K, 3), np.nan)
-        hand = np.full((n, K, 2), np.nan)
-        fused = np.full((n, K, 2), np.nan)
-        leader = np.full((n, K, 2), np.nan)
-        src = np.asarray(sc.source, float)
-        wall0 = time.perf_counter()
-        row = 0
-        report_every = max(1, steps // 100)
-        for k in range(steps + 1):
-            outs = self.step() if k < steps else self._observe()
-            if k % stride == 0 or k == steps:
-                if row >= K:
-                    row = K - 1
-                rec_t[row] = k * sc.sim.dt
-                for i, (b, o) in enumerate(zip(self.bodies, outs)):
-                    body[i, row] = (b.x, b.y, b.theta)
-                    hand[i, row] = b.hand
-                    if o is not None:
-                        fused[i, row] = o.fused
-                        if o.leader is not None:
-                            leader[i, row] = o.leader
-                row += 1
-            if progress is not None and k % report_every == 0:
-                progress(k / steps)
+        rec = record_run(sc, len(self.nodes), self.step, self._sample, progress)
         for lg in self.loggers:
             lg.summary(self.clock.t, sc.source, {"pf_resamples": lg.core.pf.resamples})
             lg.log.close()
-        keep = ~np.isnan(rec_t)
-        rec_t, body, hand, fused, leader = rec_t[keep], body[:, keep], hand[:, keep], fused[:, keep], leader[:, keep]
-        le_t = np.linalg.norm(fused - src, axis=2)
+        src = np.asarray(sc.source, float)
         triggers = [node.core.trigger for node in self.nodes]
         final = [o.fused if o is not None else (math.nan, math.nan) for o in self.last_outputs]
         return RunResult(
@@ -157,8 +126,7 @@ class World:
             fre=[communication_frequency(tr.events, tr.samples) for tr in triggers],
             le=[float(np.hypot(f[0] - src[0], f[1] - src[1])) for f in final],
             events=[tr.events for tr in triggers], samples=[tr.samples for tr in triggers],
-            wall_s=time.perf_counter() - wall0,
-            t=rec_t, body=body, hand=hand, fused=fused, leader=leader, le_t=le_t,
+            **rec,
             counters={
                 "pf_resamples": [nd.core.pf.resamples for nd in self.nodes],
                 "pf_reinitialisations": [nd.core.pf.reinitialisations for nd in self.nodes],
@@ -169,6 +137,13 @@ class World:
                 "failsafe_transitions": [sp.failsafe.transition_count for sp in self.supervisors],
             })
 
-    def _observe(self):
-        """The state at the end of the run, without stepping (the last recorded sample)."""
-        return self.last_outputs
+    def _sample(self, stepped: bool):
+        """(body, hand, fused, leader) now, for :func:`~sim_backend.results.record_run`."""
+        outs = self.last_outputs
+        body = [(b.x, b.y, b.theta) for b in self.bodies]
+        hand = [b.hand for b in self.bodies]
+        if not stepped:
+            return body, hand, None, None
+        fused = [o.fused if o is not None else (math.nan, math.nan) for o in outs]
+        leader = [o.leader if o is not None and o.leader is not None else (math.nan, math.nan) for o in outs]
+        return body, hand, fused, leader
