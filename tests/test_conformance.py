@@ -9,13 +9,16 @@ Each rig builds the port under test and a handle on the truth behind it:
 - base: the sim base, the Create and Kobuki drivers on their emulators (ptys), and the
   Kobuki behind the guard process.
 
-The same assertions run on every rig: what the runtime relies on from the port.
+The same assertions run on every rig: what the runtime relies on from the port. With
+QBOT_HW_RADIO (two URLs), QBOT_HW_MOCAP, QBOT_HW_SENSOR or QBOT_HW_BASE set, a `hardware` rig
+runs them on a real device too.
 """
 
 from __future__ import annotations
 
 import contextlib
 import math
+import os
 import socket
 import time
 
@@ -43,6 +46,22 @@ def wait_for(fn, timeout=5.0, step=None):
         if time.monotonic() > deadline:
             raise AssertionError(f"nothing within {timeout} s")
         (step or (lambda: time.sleep(0.005)))()
+
+
+# ------------------------------------------------------------------------- real hardware
+#: the same suite on real devices, when their URLs are given (off by default; see the README)
+HW = {"radio": "QBOT_HW_RADIO", "mocap": "QBOT_HW_MOCAP", "sensor": "QBOT_HW_SENSOR", "base": "QBOT_HW_BASE"}
+
+
+def hardware(kind: str) -> list[str]:
+    """["hardware"] when the environment names a real device of ``kind``, else nothing."""
+    return ["hardware"] if os.environ.get(HW[kind]) else []
+
+
+def needs_truth(rig) -> None:
+    """A test that moves what the device measures cannot run on a real device."""
+    if getattr(rig, "hardware", False):
+        pytest.skip("moves the truth behind the port: emulators only")
 
 
 # ------------------------------------------------------------------------------------ radio
@@ -100,9 +119,26 @@ class XBeeRadioRig:
             m.close()
 
 
-@pytest.fixture(params=["sim", "udp", "xbee"])
+class HardwareRadioRig:
+    """Two real radios on this computer, QBOT_HW_RADIO="URL_A,URL_B" (e.g. two XBees)."""
+
+    hardware = True
+
+    def __init__(self):
+        a, b = (u.strip() for u in os.environ[HW["radio"]].split(","))
+        self.a, self.b = open_device("radio", a), open_device("radio", b)
+
+    def advance(self):
+        time.sleep(0.002)
+
+    def close(self):
+        for r in (self.a, self.b):
+            r.close()
+
+
+@pytest.fixture(params=["sim", "udp", "xbee"] + hardware("radio"))
 def radio_rig(request):
-    rig = {"sim": SimRadioRig, "udp": UdpRadioRig, "xbee": XBeeRadioRig}[request.param]()
+    rig = {"sim": SimRadioRig, "udp": UdpRadioRig, "xbee": XBeeRadioRig, "hardware": HardwareRadioRig}[request.param]()
     yield rig
     rig.close()
 
@@ -200,10 +236,28 @@ class NatNetRig:
         self.server.close()
 
 
-@pytest.fixture(params=["sim", "natnet-3.1", "natnet-4.1"])
+class HardwareMocapRig:
+    """The real mocap, QBOT_HW_MOCAP="natnet://MOTIVE?rigid_body=qbot1&..." with the body tracked
+    and still: the tests that move the truth cannot run on it."""
+
+    hardware = True
+
+    def __init__(self):
+        self.port = open_device("mocap", os.environ[HW["mocap"]])
+
+    def advance(self):
+        time.sleep(0.002)
+
+    def close(self):
+        self.port.close()
+
+
+@pytest.fixture(params=["sim", "natnet-3.1", "natnet-4.1"] + hardware("mocap"))
 def mocap_rig(request):
     if request.param == "sim":
         rig = SimMocapRig()
+    elif request.param == "hardware":
+        rig = HardwareMocapRig()
     else:
         major, minor = request.param.split("-")[1].split(".")
         rig = NatNetRig((int(major), int(minor)))
@@ -222,8 +276,20 @@ def _pose_near(rig, x, y, yaw, valid=True, timeout=5.0):
     return wait_for(check, timeout, step=lambda: None)
 
 
+def _first_pose(rig, timeout=5.0):
+    """The first valid pose: on hardware wherever the body is; on a rig, the truth's start."""
+    if getattr(rig, "hardware", False):
+        def check():
+            rig.advance()
+            p = rig.port.latest()
+            return p if isinstance(p, PoseSample) and p.valid else None
+        return wait_for(check, timeout, step=lambda: None)
+    return _pose_near(rig, 1.0, 2.0, 0.5)
+
+
 def test_mocap_reports_the_pose_and_follows_it(mocap_rig):
     rig = mocap_rig
+    needs_truth(rig)
     _pose_near(rig, 1.0, 2.0, 0.5)
     rig.set(-3.0, 4.5, -2.5)
     p = _pose_near(rig, -3.0, 4.5, -2.5)
@@ -232,7 +298,7 @@ def test_mocap_reports_the_pose_and_follows_it(mocap_rig):
 
 def test_mocap_never_returns_the_same_frame_twice(mocap_rig):
     rig = mocap_rig
-    _pose_near(rig, 1.0, 2.0, 0.5)
+    _first_pose(rig)
     seen = []
     deadline = time.monotonic() + 0.3
     while time.monotonic() < deadline:
@@ -245,6 +311,7 @@ def test_mocap_never_returns_the_same_frame_twice(mocap_rig):
 
 def test_mocap_tracking_lost_is_flagged(mocap_rig):
     rig = mocap_rig
+    needs_truth(rig)
     rig.set(1.0, 2.0, 0.5, valid=False)
     _pose_near(rig, 0, 0, 0, valid=False)
 
@@ -289,15 +356,34 @@ class SerialSensorRig:
         self.emu.close()
 
 
-@pytest.fixture(params=["sim", "serial-sensor"])
+class HardwareSensorRig:
+    """The real signal module, QBOT_HW_SENSOR="serial-sensor:///dev/ttyACM0?baud=115200"."""
+
+    hardware = True
+
+    def __init__(self):
+        self.port = open_device("sensor", os.environ[HW["sensor"]])
+
+    def set(self, value):
+        pass  # the field is what it is
+
+    def advance(self):
+        time.sleep(0.002)
+
+    def close(self):
+        self.port.close()
+
+
+@pytest.fixture(params=["sim", "serial-sensor"] + hardware("sensor"))
 def sensor_rig(request):
-    rig = SimSensorRig() if request.param == "sim" else SerialSensorRig()
+    rig = {"sim": SimSensorRig, "serial-sensor": SerialSensorRig, "hardware": HardwareSensorRig}[request.param]()
     yield rig
     rig.close()
 
 
 def test_sensor_reads_the_field_and_follows_it(sensor_rig):
     rig = sensor_rig
+    needs_truth(rig)
     for value in (-72.5, -65.25):
         rig.set(value)
 
@@ -383,9 +469,36 @@ class SerialBaseRig:
         self.emu.close()
 
 
-@pytest.fixture(params=["sim", "create", "kobuki", "kobuki-guarded"])
+class HardwareBaseRig:
+    """The real base, QBOT_HW_BASE="kobuki:///dev/ttyUSB1" (the robot on blocks: the wheels
+    turn); its own encoders are the truth."""
+
+    hardware = True
+
+    def __init__(self):
+        self.port = open_device("base", os.environ[HW["base"]], robot_model=P)
+        self._last = (0.0, 0.0)
+
+    def advance(self):
+        time.sleep(0.002)
+
+    def wheel_speeds(self):
+        ws = self.port.wheel_speeds()
+        if ws is not None:
+            self._last = (ws.left * P.wheel_radius, ws.right * P.wheel_radius)
+        return self._last
+
+    def close(self):
+        with contextlib.suppress(Exception):
+            self.port.close()
+
+
+@pytest.fixture(params=["sim", "create", "kobuki", "kobuki-guarded"] + hardware("base"))
 def base_rig(request):
-    rig = SimBaseRig() if request.param == "sim" else SerialBaseRig(request.param)
+    if request.param == "hardware":
+        rig = HardwareBaseRig()
+    else:
+        rig = SimBaseRig() if request.param == "sim" else SerialBaseRig(request.param)
     yield rig
     rig.close()
 
