@@ -32,6 +32,7 @@ from __future__ import annotations
 import ctypes
 import ctypes.util
 import math
+from collections import namedtuple
 
 import numba
 import numpy as np
@@ -50,6 +51,18 @@ P_DT, P_L, P_MASS, P_J, P_WR, P_AXLE, P_JW, P_VMAX, P_OMAX, P_TMAX = range(10)
 P_ALPHA, P_BETA, P_GAMMA, P_FLOOR, P_MIN_INT, P_HEART, P_UMAX = range(10, 17)
 P_GAIN, P_LVMAX, P_RANGE, P_TIMEOUT = range(17, 21)
 N_PARAMS = 21
+
+# -- the bundles the kernels take (named, so two arrays of one type cannot be swapped) -----------
+#: what every robot of the scenario is configured with
+Team = namedtuple("Team", "prm order offsets informed leader_offset include_self share_own")
+#: what each robot knows of the others, (receiver, sender) pairs
+Tables = namedtuple("Tables", "have rpos rvel rest rseq rtime lost received counts linked m_linked "
+                              "view_changed view_adj budget moved")
+#: the robots' own state, one row per robot
+Robots = namedtuple("Robots", "body tau state hand hvel p_s fused leader_init lx lv u_linked xhat vhat lhx "
+                              "lhv yz u dirty started last_event events g seq fire sendable m_norm")
+#: packets as the receivers decode them: this tick's broadcasts, or the ones due for delivery
+Packets = namedtuple("Packets", "mask pos vel est seq")
 
 #: relative band around the range inside which the exact ``hypot`` test decides
 _BAND = 1e-12
@@ -152,9 +165,7 @@ def _pf_row(i, P, hand, noise, draw, fns, states, scale, readings, active, offse
 
 # -- neighbour table ------------------------------------------------------------------------------
 @_jit
-def receive(now, mask, m_pos, m_vel, m_est, m_seq, have, rpos, rvel, rest, rseq, rtime, lost,
-            received, dirty, view_changed, view_adj, m_linked, budget, moved, track, timeout, rng,
-            counts):
+def receive(now, inbox, tab, rob, track, timeout, rng):
     """Deliver the frames of ``mask[s, r]`` and expire silent neighbours.
 
     The rules of :class:`qbot_runtime.comm.neighbour_table.NeighbourTable`: a first frame (or one
@@ -172,6 +183,11 @@ def receive(now, mask, m_pos, m_vel, m_est, m_seq, have, rpos, rvel, rest, rseq,
     (:func:`_evaluate_view`) only once ``moved[r]`` reaches ``budget[r]``. ``counts`` gets
     (expired, duplicates, resyncs) added.
     """
+    mask, m_pos, m_vel, m_est, m_seq = inbox.mask, inbox.pos, inbox.vel, inbox.est, inbox.seq
+    have, rpos, rvel, rest, rseq, rtime, lost = tab.have, tab.rpos, tab.rvel, tab.rest, tab.rseq, tab.rtime, tab.lost
+    received, counts, dirty = tab.received, tab.counts, rob.dirty
+    view_changed, view_adj, m_linked, budget, moved = (tab.view_changed, tab.view_adj, tab.m_linked,
+                                                       tab.budget, tab.moved)
     n = have.shape[0]
     members = np.empty(n, np.int64)
     for s in range(n):
@@ -363,10 +379,14 @@ def refresh_view(i, linked, m_linked, rpos, view_adj, rng, rng2, budget):
 
 # -- linked sets, fusion, leader ------------------------------------------------------------------
 @_jit
-def relate(hand, p_s, have, rpos, rest, order, informed, offsets, leader_offset, include_self,
-           prm, linked, fused, leader_init, lx, lv, m_linked, view_changed, view_adj, track,
-           u_linked, dirty, budget):
+def relate(team, tab, rob, track):
     """a_ij, (15) over the robots heard within range, (32) + (8) for the informed robots."""
+    hand, p_s, fused, leader_init, lx, lv = rob.hand, rob.p_s, rob.fused, rob.leader_init, rob.lx, rob.lv
+    u_linked, dirty = rob.u_linked, rob.dirty
+    have, rpos, rest, linked, m_linked = tab.have, tab.rpos, tab.rest, tab.linked, tab.m_linked
+    view_changed, view_adj, budget = tab.view_changed, tab.view_adj, tab.budget
+    order, informed, offsets, leader_offset = team.order, team.informed, team.offsets, team.leader_offset
+    include_self, prm = team.include_self, team.prm
     n = hand.shape[0]
     rng = prm[P_RANGE]
     rng2 = rng * rng
@@ -466,10 +486,7 @@ def _formation(i, linked, rpos, rvel, order, offsets, informed, xhat, vhat, lhx,
 
 
 @_jit
-def act(t, prm, m_norm, hand, hvel, state, p_s, fused, linked, rpos, rvel, order, offsets,
-        informed, leader_offset, lx, lv, share_own,
-        xhat, vhat, lhx, lhv, yz, u, dirty, started, last_event, events, g, seq,
-        fire, sendable, m_pos, m_vel, m_est, m_seq, tx_mask, body, tau):
+def act(t, team, tab, rob, out):
     """(16)-(17), the broadcast, (35), (5)-(7) with clamping, the range mask, then (1).
 
     On return ``fire[i]`` says robot i broadcast, ``sendable[i]`` that its packet could be
@@ -477,6 +494,14 @@ def act(t, prm, m_norm, hand, hvel, state, p_s, fused, linked, rpos, rvel, order
     decode it (float32 positions and estimates, mm/s velocities) and ``tx_mask[s, r]`` the
     receivers within range of each sender at this tick.
     """
+    prm, order, offsets, informed = team.prm, team.order, team.offsets, team.informed
+    leader_offset, share_own = team.leader_offset, team.share_own
+    linked, rpos, rvel = tab.linked, tab.rpos, tab.rvel
+    m_norm, hand, hvel, state, p_s, fused = rob.m_norm, rob.hand, rob.hvel, rob.state, rob.p_s, rob.fused
+    lx, lv, xhat, vhat, lhx, lhv, yz, u = rob.lx, rob.lv, rob.xhat, rob.vhat, rob.lhx, rob.lhv, rob.yz, rob.u
+    dirty, started, last_event, events, g, seq = rob.dirty, rob.started, rob.last_event, rob.events, rob.g, rob.seq
+    fire, sendable, body, tau = rob.fire, rob.sendable, rob.body, rob.tau
+    m_pos, m_vel, m_est, m_seq, tx_mask = out.pos, out.vel, out.est, out.seq, out.mask
     n = hand.shape[0]
     L = prm[P_L]
     mass = prm[P_MASS]

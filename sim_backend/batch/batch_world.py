@@ -327,6 +327,25 @@ class BatchWorld:
         self.radio_received = np.zeros(n, np.int64)
         self.radio_dropped = np.zeros(n, np.int64)
         self.k = 0
+        # the kernels' arguments, named: the bundles hold the arrays above (never rebound)
+        self._team = K.Team(prm=self.prm, order=self.order, offsets=self.offsets, informed=self.informed,
+                            leader_offset=self.leader_offset, include_self=self.include_self,
+                            share_own=self.share_own)
+        self._tables = K.Tables(have=self.have, rpos=self.rpos, rvel=self.rvel, rest=self.rest, rseq=self.rseq,
+                                rtime=self.rtime, lost=self.lost, received=self.radio_received,
+                                counts=self.table_counts, linked=self.linked, m_linked=self.m_linked,
+                                view_changed=self.view_changed, view_adj=self.view_adj, budget=self.view_budget,
+                                moved=self.view_moved)
+        self._robots = K.Robots(body=self.body, tau=self.tau, state=self.state, hand=self.hand,
+                                hvel=self.hand_velocity, p_s=self.estimate, fused=self.fused,
+                                leader_init=self.leader_init, lx=self.lx, lv=self.lv, u_linked=self.u_linked,
+                                xhat=self.xhat, vhat=self.vhat, lhx=self.lhx, lhv=self.lhv, yz=self.yz, u=self.u,
+                                dirty=self.dirty, started=self.started, last_event=self.last_event,
+                                events=self.events, g=self.g, seq=self.seq, fire=self.fired,
+                                sendable=self.sendable, m_norm=self.m_norm)
+        self._out = K.Packets(mask=self.tx_mask, pos=self.m_pos, vel=self.m_vel, est=self.m_est, seq=self.m_seq)
+        self._inbox = [K.Packets(mask=self.pend_mask[d], pos=self.pend_pos[d], vel=self.pend_vel[d],
+                                 est=self.pend_est[d], seq=self.pend_seq[d]) for d in range(D)]
 
     # -- particle filter ------------------------------------------------------------------------
     def _reset_pf(self, i: int) -> None:
@@ -452,28 +471,16 @@ class BatchWorld:
         slot = k % self.delay
         timeout = self.sc.radio.neighbour_timeout
         if self.pend_any[slot] or timeout > 0:
-            K.receive(t, self.pend_mask[slot], self.pend_pos[slot], self.pend_vel[slot],
-                      self.pend_est[slot], self.pend_seq[slot], self.have, self.rpos, self.rvel,
-                      self.rest, self.rseq, self.rtime, self.lost, self.radio_received, self.dirty,
-                      self.view_changed, self.view_adj, self.m_linked, self.view_budget, self.view_moved,
-                      self.m_fixed is None, timeout, self.prm[K.P_RANGE], self.table_counts)
+            K.receive(t, self._inbox[slot], self._tables, self._robots, self.m_fixed is None, timeout,
+                      self.prm[K.P_RANGE])
             self.pend_mask[slot].fill(False)
             self.pend_any[slot] = False
         K.sense(self.body, self.prm, self.state, self.hand, self.hand_velocity)
         self._update_pf()
-        K.relate(self.hand, self.estimate, self.have, self.rpos, self.rest, self.order,
-                 self.informed, self.offsets, self.leader_offset, self.include_self, self.prm,
-                 self.linked, self.fused, self.leader_init, self.lx, self.lv, self.m_linked,
-                 self.view_changed, self.view_adj, self.m_fixed is None, self.u_linked, self.dirty,
-                 self.view_budget)
+        K.relate(self._team, self._tables, self._robots, self.m_fixed is None)
         self._update_m_norm()
         # fused and the leader as the robots used them this tick (act advances the bodies)
-        K.act(t, self.prm, self.m_norm, self.hand, self.hand_velocity, self.state, self.estimate,
-              self.fused, self.linked, self.rpos, self.rvel, self.order, self.offsets,
-              self.informed, self.leader_offset, self.lx, self.lv, self.share_own,
-              self.xhat, self.vhat, self.lhx, self.lhv, self.yz, self.u, self.dirty, self.started,
-              self.last_event, self.events, self.g, self.seq, self.fired, self.sendable,
-              self.m_pos, self.m_vel, self.m_est, self.m_seq, self.tx_mask, self.body, self.tau)
+        K.act(t, self._team, self._tables, self._robots, self._out)
         self.samples += 1
         sent = self.fired & self.sendable
         if sent.any():
