@@ -70,3 +70,32 @@ def test_config_keys_lists_defaults(capsys):
     assert main(["config-keys"]) == 0
     out = capsys.readouterr().out
     assert "field.log_base = 'e'" in out and "trigger.rule = 'floor'" in out
+
+
+def test_every_option_of_every_command_says_what_it_does():
+    import argparse
+
+    from qbot_runtime.tools.cli import _parser
+
+    def parsers(p, path):
+        yield path, p
+        for a in p._actions:
+            if isinstance(a, argparse._SubParsersAction):
+                for name, sp in a.choices.items():
+                    yield from parsers(sp, f"{path} {name}")
+
+    silent = [(path, a.dest) for path, p in parsers(_parser(), "qbot") for a in p._actions
+              if not isinstance(a, (argparse._HelpAction, argparse._SubParsersAction, argparse._VersionAction))
+              and not a.help]
+    assert silent == []
+
+
+def test_a_closed_pipe_ends_quietly():
+    proc = subprocess.run(f"{sys.executable} -m qbot_runtime config-keys | head -1", shell=True,
+                          capture_output=True, text=True)
+    assert proc.stdout.count("\n") == 1 and "Traceback" not in proc.stderr and "BrokenPipe" not in proc.stderr
+
+
+def test_preflight_on_a_scenario_file_says_so(capsys):
+    assert main(["preflight", CASE1]) == 2
+    assert "this is a scenario, not a robot file" in capsys.readouterr().err

@@ -88,6 +88,9 @@ def load_robot_config(path: str | Path) -> RobotConfig:
         raise ConfigError(f"not valid YAML{where}", source=source) from None
     if not isinstance(data, dict):
         raise ConfigError("must be a YAML mapping of keys", source=source)
+    if "robot_id" not in data and "robots" in data:
+        raise ConfigError("this is a scenario, not a robot file: give a robot file (robot_id, scenario, devices; "
+                          "`qbot emulate` writes them)", source=source)
     rf: RobotFile = build(RobotFile, data, "", source)
     scenario_path = Path(rf.scenario)
     if not scenario_path.is_absolute():

@@ -73,8 +73,14 @@ def _seconds_or_zero(text: str) -> float:
     return _seconds(text)
 
 
+#: where every command writes by default (``.gitignore`` covers it)
+OUT = Path("out")
+SET_HELP = "override a config key, e.g. --set particle_filter.particles=2000 (repeatable)"
+
+
 def _parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="qbot", description="Multi-robot signal source localisation runtime (Pan et al. 2018).")
+    p = _Parser(prog="qbot", description="Multi-robot signal source localisation runtime (Pan et al. 2018). "
+                                         f"Outputs go under ./{OUT}/ unless a path is given.")
     p.add_argument("--version", action="version", version=f"qbot-runtime {__version__}")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
@@ -83,17 +89,18 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--runs", type=_positive_int, default=1, help="independent seeded runs (default 1)")
     s.add_argument("--seed", type=int, default=None, help="seed of the first run (default: sim.seed); run k uses seed + k")
     s.add_argument("--jobs", type=_positive_int, default=None, help="worker processes (default: min(runs, CPUs))")
-    s.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a config key, e.g. --set particle_filter.particles=2000 (repeatable)")
-    s.add_argument("--json", type=Path, default=None, metavar="PATH", help="write the table as JSON")
-    s.add_argument("--plot", type=Path, default=None, metavar="DIR", help="write PNG figures (trajectories, LE_i(t))")
+    s.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE", help=SET_HELP)
+    s.add_argument("--json", type=Path, default=None, metavar="PATH", help="write the table as JSON (default: none)")
+    s.add_argument("--plot", type=Path, default=None, metavar="DIR",
+                   help="write PNG figures (trajectories, LE_i(t)) into DIR (default: none)")
     s.add_argument("--log", type=Path, default=None, metavar="DIR",
-                   help="write trial logs (one MCAP per robot) into DIR/seed<S>/, as qbot run does")
+                   help="write trial logs (one MCAP per robot) into DIR/seed<S>/, as qbot run does; the per-robot "
+                        "simulator that logs runs about 2.3 times slower (default: no logs)")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
 
     g = sub.add_parser("check-gains", help="Theorem 1's conditions and the closed-loop eigenvalues")
-    g.add_argument("config")
-    g.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    g.add_argument("config", help="scenario YAML whose consensus and trigger gains are checked")
+    g.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE", help=SET_HELP)
 
     sub.add_parser("config-keys", help="every configuration key with its default and meaning")
 
@@ -101,74 +108,80 @@ def _parser() -> argparse.ArgumentParser:
     e.add_argument("config", help="scenario YAML")
     e.add_argument("--out", type=Path, required=True, metavar="DIR", help="folder for robot<ID>.yaml, team.key, scenario.yaml")
     e.add_argument("--base", choices=["kobuki", "create"], default="kobuki", help="which base to emulate (default kobuki)")
-    e.add_argument("--natnet-version", default="4.1", choices=["3.0", "3.1", "4.0", "4.1"])
-    e.add_argument("--seed", type=int, default=0)
+    e.add_argument("--natnet-version", default="4.1", choices=["3.0", "3.1", "4.0", "4.1"],
+                   help="NatNet protocol version the emulated Motive speaks (default 4.1)")
+    e.add_argument("--seed", type=int, default=0, help="seed of the emulated world's draws (default 0)")
     e.add_argument("--duration", type=_seconds, default=None, metavar="S", help="stop after S seconds (default: until interrupted)")
-    e.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    e.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE", help=SET_HELP)
 
     r = sub.add_parser("run", help="run one robot: its devices, the 1 kHz loop, failsafes, the trial log")
     r.add_argument("config", help="the robot file (robot<ID>.yaml)")
-    r.add_argument("--robot", type=int, default=None, metavar="ID", help="check that the file is this robot's")
-    r.add_argument("--log", type=Path, default=None, metavar="PATH", help="MCAP log file (default: logs/robot<ID>-<time>.mcap)")
+    r.add_argument("--robot", type=int, default=None, metavar="ID", help="check that the file is this robot's (default: no check)")
+    r.add_argument("--log", type=Path, default=None, metavar="PATH",
+                   help=f"MCAP log file (default: {OUT}/logs/robot<ID>-<date>-<time>.mcap)")
     r.add_argument("--no-log", action="store_true", help="run without a log")
     r.add_argument("--overwrite", action="store_true", help="replace an existing file at --log (refused otherwise)")
     r.add_argument("--duration", type=_seconds, default=None, metavar="S", help="stop after S seconds (default: until Ctrl-C)")
     r.add_argument("--realtime", action="store_true", help="ask for SCHED_FIFO (warns when not permitted)")
-    r.add_argument("--cpus", default=None, metavar="LIST", help="pin to these CPUs, e.g. 1 or 0,1")
+    r.add_argument("--cpus", default=None, metavar="LIST", help="pin the loop to these CPUs, e.g. 1 or 0,1 (default: not pinned)")
     r.add_argument("--quiet", action="store_true", help="no live status line")
 
-    lg = sub.add_parser("log", help="inspect or export a trial log")
+    lg = sub.add_parser("log", help="inspect, export or merge trial logs")
     lsub = lg.add_subparsers(dest="log_command", required=True, metavar="ACTION")
     li = lsub.add_parser("info", help="channels, counts, time span, metadata; how much of a cut file was recovered")
-    li.add_argument("file")
+    li.add_argument("file", help="an MCAP trial log")
     le = lsub.add_parser("export", help="export channels to csv, parquet or tlog")
-    le.add_argument("file")
-    le.add_argument("--format", required=True, choices=["csv", "parquet", "tlog"])
+    le.add_argument("file", help="an MCAP trial log")
+    le.add_argument("--format", required=True, choices=["csv", "parquet", "tlog"],
+                    help="csv or parquet: one table per channel; tlog: the radio traffic for MAVLink tools")
     le.add_argument("--channels", default=None, help="comma-separated channel names (default: all)")
-    le.add_argument("--out", type=Path, default=None, metavar="PATH")
+    le.add_argument("--out", type=Path, default=None, metavar="PATH",
+                    help="folder (csv, parquet) or file (tlog) (default: beside the log, named after it)")
 
     rp = sub.add_parser("replay", help="feed a log's inputs through the estimator and controller again")
-    rp.add_argument("file")
-    rp.add_argument("--json", type=Path, default=None, metavar="PATH")
+    rp.add_argument("file", help="an MCAP trial log of this version")
+    rp.add_argument("--json", type=Path, default=None, metavar="PATH", help="write the comparison as JSON (default: none)")
 
     rep = sub.add_parser("report", help="the paper's table and figures from a folder of trial logs")
-    rep.add_argument("dir")
-    rep.add_argument("--json", type=Path, default=None, metavar="PATH")
-    rep.add_argument("--plot", type=Path, default=None, metavar="DIR")
+    rep.add_argument("dir", help="folder searched for MCAP trial logs (one subfolder per trial, or flat)")
+    rep.add_argument("--json", type=Path, default=None, metavar="PATH", help="write the tables as JSON (default: none)")
+    rep.add_argument("--plot", type=Path, default=None, metavar="DIR", help="write PNG figures into DIR (default: none)")
 
     sl = sub.add_parser("sil", help="rehearse a trial: the emulators and one qbot run process per robot, in real time")
     sl.add_argument("config", help="scenario YAML")
     sl.add_argument("--duration", type=_seconds, default=10.0, metavar="S", help="seconds of real time (default 10)")
-    sl.add_argument("--out", type=Path, default=None, metavar="DIR", help="default: sil-<date>-<time>")
-    sl.add_argument("--base", choices=["kobuki", "create"], default="kobuki")
-    sl.add_argument("--seed", type=int, default=0)
-    sl.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
-    sl.add_argument("--json", type=Path, default=None, metavar="PATH")
-    sl.add_argument("--plot", type=Path, default=None, metavar="DIR")
+    sl.add_argument("--out", type=Path, default=None, metavar="DIR", help=f"default: {OUT}/sil-<date>-<time>")
+    sl.add_argument("--base", choices=["kobuki", "create"], default="kobuki", help="which base to emulate (default kobuki)")
+    sl.add_argument("--seed", type=int, default=0, help="seed of the emulated world's draws (default 0)")
+    sl.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE", help=SET_HELP)
+    sl.add_argument("--json", type=Path, default=None, metavar="PATH", help="write the report as JSON (default: none)")
+    sl.add_argument("--plot", type=Path, default=None, metavar="DIR", help="write the report's figures into DIR (default: none)")
 
     b = sub.add_parser("bench", help="benchmarks: particle filter, robot step, SIL speed, memory")
-    b.add_argument("--json", type=Path, default=None, metavar="PATH")
+    b.add_argument("--json", type=Path, default=None, metavar="PATH", help="write the results as JSON (default: none)")
     b.add_argument("--quick", action="store_true", help="fewer calls, shorter horizons (about 20 s)")
-    b.add_argument("--plot", type=Path, default=None, metavar="DIR", help="write sil_cost.png into DIR")
+    b.add_argument("--plot", type=Path, default=None, metavar="DIR", help="write sil_cost.png into DIR (default: none)")
     b.add_argument("--sizes", action="append", default=[], metavar="NAME=VALUE",
                    help="change one size, e.g. pf_particles=1000,10000 or sil=3x10000x1.0 (repeatable)")
 
     w = sub.add_parser("sweep", help="run a grid of configurations, one table row per combination")
-    w.add_argument("config")
+    w.add_argument("config", help="scenario YAML the grid overrides")
     w.add_argument("--grid", action="append", required=True, metavar="KEY=V1,V2,...",
                    help="a key and its values (repeatable: the cartesian product runs)")
-    w.add_argument("--runs", type=_positive_int, default=1)
-    w.add_argument("--seed", type=int, default=None)
-    w.add_argument("--jobs", type=_positive_int, default=None)
-    w.add_argument("--scheduler", default=None, metavar="ADDRESS", help="a Dask scheduler, e.g. tcp://127.0.0.1:8786")
+    w.add_argument("--runs", type=_positive_int, default=1, help="seeded runs per combination (default 1)")
+    w.add_argument("--seed", type=int, default=None, help="seed of the first run (default: sim.seed)")
+    w.add_argument("--jobs", type=_positive_int, default=None, help="local worker processes (default: min(runs, CPUs))")
+    w.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                   help="a Dask scheduler, e.g. tcp://127.0.0.1:8786 (default: local processes)")
     w.add_argument("--out", type=Path, default=None, metavar="DIR",
-                   help="results.jsonl is appended as runs finish; a rerun skips finished runs")
-    w.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+                   help="results.jsonl is appended as runs finish; a rerun skips finished runs (default: none)")
+    w.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE", help=SET_HELP)
 
     f = sub.add_parser("preflight", help="open every device of a robot config, report what answered")
     f.add_argument("robot_config", help="robot YAML, e.g. one written by `qbot emulate`")
-    f.add_argument("--json", type=Path, default=None, metavar="PATH")
-    f.add_argument("--wait", type=_seconds, default=2.0, metavar="S", help="how long to wait for live data per device")
+    f.add_argument("--json", type=Path, default=None, metavar="PATH", help="write the reports as JSON (default: none)")
+    f.add_argument("--wait", type=_seconds, default=2.0, metavar="S",
+                   help="how long to wait for live data per device (default 2)")
     f.add_argument("--listen", type=_seconds_or_zero, default=None, metavar="S",
                    help="listen on the radio at least S s for other robots: one id from two sources, this robot's "
                         "own id, a clock beyond security.max_age fail the check (default: as long as --wait; 0: off)")
@@ -317,7 +330,7 @@ def cmd_run(args) -> int:
                           key="robot_id")
     log = None
     if not args.no_log:
-        log = args.log or Path("logs") / f"robot{rc.robot_id}-{time.strftime('%Y%m%d-%H%M%S')}.mcap"
+        log = args.log or OUT / "logs" / f"robot{rc.robot_id}-{time.strftime('%Y%m%d-%H%M%S')}.mcap"
         if log.is_file() and log.stat().st_size > 0 and not args.overwrite:
             raise ConfigError("exists (the log of an earlier trial, or another file): give another path, "
                               "or --overwrite to replace it", source=f"--log {log}")
@@ -403,12 +416,25 @@ def cmd_sil(args) -> int:
 
     sc = load_scenario(args.config, args.overrides)  # one clean error before anything starts
     check_memory(sc, 1, len(sc.robots), source=args.config)  # one qbot run process per robot
-    out = args.out or Path(f"sil-{time.strftime('%Y%m%d-%H%M%S')}")
+    out = args.out or OUT / f"sil-{time.strftime('%Y%m%d-%H%M%S')}"
     if any((out / "trial").glob("robot*.mcap")):
         raise ConfigError("holds the logs of an earlier rehearsal: give another --out", source=str(out / "trial"))
     print(f"sil: {args.duration:g} s in real time, logs in {out / 'trial'}", flush=True)
+    tty = sys.stderr.isatty()
+    shown = {"t": -10.0}
+
+    def progress(elapsed, status):
+        if not tty and elapsed - shown["t"] < 5.0:  # a log file: a line every 5 s, not a flood
+            return
+        shown["t"] = elapsed
+        line = f"sil {min(elapsed, args.duration):5.1f}/{args.duration:g} s | " + " | ".join(
+            f"robot {rid}: {st}" for rid, st in sorted(status.items()))
+        print(("\r" + line.ljust(100)) if tty else line, end="" if tty else "\n", file=sys.stderr, flush=True)
+
     robots, trial = run_sil(args.config, out, args.duration, base=args.base, overrides=args.overrides,
-                            seed=args.seed)
+                            seed=args.seed, progress=progress)
+    if tty:
+        print(file=sys.stderr)
     crashed = [r for r in robots if r.returncode != 0]
     for r in crashed:
         print("sil: " + crash_report(r), file=sys.stderr)
@@ -458,6 +484,13 @@ def main(argv: list[str] | None = None) -> int:
                "report": cmd_report, "sil": cmd_sil}[args.command]
     try:
         return handler(args)
+    except BrokenPipeError:  # `qbot config-keys | head`: the reader left; say nothing more
+        try:
+            devnull = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(devnull, sys.stdout.fileno())
+        except OSError:
+            pass
+        return 0
     except QbotError as exc:
         print(f"qbot: error: {exc}", file=sys.stderr)
         return 2
