@@ -20,9 +20,14 @@ def test_sim_table_json_and_plots(tmp_path, capsys):
                "--plot", str(tmp_path / "fig"), *SHORT])
     assert rc == 0
     text = capsys.readouterr().out
-    assert "Robot 1" in text and "Table 3" in text and "1.81 (0.44)" in text
+    # shorter and with fewer particles than the paper: its Table 3 is not printed beside these numbers
+    assert "Robot 1" in text and "Table 3" not in text and "1.81 (0.44)" not in text
+    assert text.startswith("paper_case1 [sim.duration=0.5, particle_filter.particles=500]:")
+    assert "its paper table is not shown" in text
     doc = json.loads(out.read_text())
     assert doc["runs"] == 2 and doc["seed"] == 4 and len(doc["robots"]) == 3
+    assert doc["scenario"].startswith("paper_case1 [") and doc["paper_table"] is None
+    assert doc["overrides"] == ["sim.duration=0.5", "particle_filter.particles=500"]
     assert set(doc["robots"][0]) == {"id", "fre_mean", "fre_std", "le_mean", "le_std"}
     assert doc["wall_s"] > 0
     for name in ("trajectories.png", "localisation_error.png"):

@@ -85,3 +85,16 @@ def test_every_design_decision_is_a_documented_key():
               "particle_filter.roughening", "trigger.rule", "trigger.floor", "trigger.min_interval",
               "robots"]:
         assert keys.get(k), f"{k} has no documentation"
+
+
+def test_overrides_that_change_the_numbers_rename_the_scenario_and_drop_the_paper_table():
+    from qbot_runtime.config.scenario import load_scenario
+
+    path = CONFIG / "paper_case1.yaml"
+    same = load_scenario(path, ["sim.backend=world", "sim.duration=20", "sim.record_every=0.1"])
+    assert same.name == "paper_case1" and same.paper_table_name == "Table 3" and same.paper_table
+    other = load_scenario(path, ["trigger.rule=literal", "sim.backend=world"])
+    assert other.name == "paper_case1 [trigger.rule=literal]"
+    assert other.paper_table == [] and other.paper_table_name == ""
+    mine = load_scenario(path, ["trigger.rule=literal", "paper_table_name=mine"])
+    assert mine.paper_table_name == "mine"  # a table given with the overrides is the user's: kept

@@ -318,12 +318,15 @@ def test_report_keeps_the_trials_of_different_scenarios_apart(tmp_path, capsys):
     out_json = tmp_path / "report.json"
     assert main(["report", str(tmp_path), "--json", str(out_json), "--plot", str(tmp_path / "plots")]) == 0
     out = capsys.readouterr().out
+    label = "[sim.duration=0.05, particle_filter.particles=200]"  # the overrides are in the name
     assert "4 trial(s), 2 scenario(s)" in out
-    assert "scenario paper_case1: 2 trial(s)" in out and "scenario paper_case2: 2 trial(s)" in out
+    assert f"scenario paper_case1 {label}: 2 trial(s)" in out and f"scenario paper_case2 {label}: 2 trial(s)" in out
+    assert "Table 3" not in out and "Table 4" not in out  # not the paper's settings: no paper columns
     doc = json.loads(out_json.read_text())
-    assert [d["scenario"] for d in doc["scenarios"]] == ["paper_case1", "paper_case2"]
+    assert [d["scenario"] for d in doc["scenarios"]] == [f"paper_case1 {label}", f"paper_case2 {label}"]
     assert all(d["runs"] == 2 and len(d["robots"]) == 3 for d in doc["scenarios"])
-    assert sorted(p.name for p in (tmp_path / "plots").iterdir()) == ["1_paper_case1", "2_paper_case2"]
+    folders = sorted(p.name for p in (tmp_path / "plots").iterdir())
+    assert [f.split("_paper_case")[0] for f in folders] == ["1", "2"] and "case1" in folders[0] and "case2" in folders[1]
 
 
 def test_report_separates_runs_of_one_scenario_with_other_settings(tmp_path, capsys):
@@ -337,8 +340,8 @@ def test_report_separates_runs_of_one_scenario_with_other_settings(tmp_path, cap
     assert main(["report", str(tmp_path)]) == 0
     out = capsys.readouterr().out
     assert "2 trial(s), 2 scenario(s)" in out
-    assert "scenario paper_case1 [particle_filter.particles=200]: 1 trial(s)" in out
-    assert "scenario paper_case1 [particle_filter.particles=300]: 1 trial(s)" in out
+    assert "scenario paper_case1 [sim.duration=0.05, particle_filter.particles=200]: 1 trial(s)" in out
+    assert "scenario paper_case1 [sim.duration=0.05, particle_filter.particles=300]: 1 trial(s)" in out
 
 
 def test_quiet_gc_freezes_the_heap_for_the_loop_and_puts_the_collector_back(monkeypatch):

@@ -25,6 +25,8 @@ reading we chose as the default:
 
 from __future__ import annotations
 
+import copy
+import dataclasses
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -33,7 +35,7 @@ from typing import Literal
 import yaml
 
 from qbot_runtime.errors import ConfigError
-from qbot_runtime.config.schema import apply_override, build, key, non_negative, positive, probability
+from qbot_runtime.config.schema import apply_override, build, key, non_negative, positive, probability, to_data
 
 Vec2 = tuple[float, float]
 
@@ -334,9 +336,45 @@ def load_scenario(path: str | Path, overrides: list[str] | tuple[str, ...] = ())
         raise ConfigError(f"not valid YAML{where}: {problem}", source=source) from None
     if not isinstance(data, dict):
         raise ConfigError("must be a YAML mapping of keys", source=source)
+    if not overrides:
+        return build(Scenario, data, "", source)
+    as_written = build(Scenario, copy.deepcopy(data), "", source)
     for assignment in overrides:
         apply_override(data, assignment, Scenario, source)
-    return build(Scenario, data, "", source)
+    return _relabel(build(Scenario, data, "", source), as_written, overrides)
+
+
+#: settings that change no number of a run: overriding them keeps the scenario the paper's
+NEUTRAL_KEYS = ("name", "description", "sim.backend", "sim.record_every", "paper_table", "paper_table_name")
+
+
+def changed_keys(sc: Scenario, reference: Scenario) -> list[str]:
+    """The dotted keys whose values differ between two scenarios (lists compared whole)."""
+    a, b = _flatten(to_data(sc)), _flatten(to_data(reference))
+    return sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
+
+
+def _flatten(data, prefix: str = "") -> dict:
+    if isinstance(data, dict):
+        out = {}
+        for k, v in data.items():
+            out.update(_flatten(v, f"{prefix}{k}."))
+        return out
+    return {prefix[:-1]: data}
+
+
+def _relabel(sc: Scenario, as_written: Scenario, overrides) -> Scenario:
+    """A scenario whose overrides change its numbers is no longer the file's: its name says
+    which keys were set, and the paper's table (which belongs to the file's settings) goes."""
+    changed = [k for k in changed_keys(sc, as_written)
+               if not any(k == n or k.startswith(n + ".") for n in NEUTRAL_KEYS)]
+    if not changed or sc.name != as_written.name:
+        return sc
+    shown = [o.strip() for o in overrides if any(o.split("=", 1)[0].strip() == k or k.startswith(o.split("=", 1)[0].strip() + ".") for k in changed)]
+    keep_table = any(o.split("=", 1)[0].strip().startswith("paper_table") for o in overrides)  # the user's own
+    return dataclasses.replace(sc, name=f"{sc.name} [{', '.join(shown or changed)}]",
+                               paper_table=sc.paper_table if keep_table else [],
+                               paper_table_name=sc.paper_table_name if keep_table else "")
 
 
 def grid_team(scenario: Scenario, n: int, spacing: float = 1.0, cols: int | None = None) -> Scenario:

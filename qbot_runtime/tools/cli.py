@@ -23,6 +23,7 @@ import argparse
 import json
 import os
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -203,20 +204,31 @@ def _simulate(sc: Scenario, seeds: list[int], jobs: int, quiet: bool, log_root: 
 
     run_once = resolve("sim.run_once")
     results = []
+    started = threading.Event()
+    if not quiet:  # the first run after an install compiles the kernels: say so instead of a frozen 0 %
+        notice = threading.Timer(1.5, lambda: started.is_set() or tqdm.write(
+            "compiling the simulator's kernels with numba (the first run after an install or an upgrade, "
+            "about 7 s; they are cached for the next runs)", file=sys.stderr))
+        notice.daemon = True
+        notice.start()
     if jobs <= 1 or len(seeds) == 1:
         for seed in seeds:
             with tqdm(total=100, desc=f"{sc.name} seed {seed}", unit="%", disable=quiet, leave=False,
                       bar_format="{desc}: {percentage:3.0f}%|{bar}| {elapsed}<{remaining}") as bar:
                 def progress(frac, bar=bar):
+                    if frac > 0:
+                        started.set()
                     bar.n = int(100 * frac)
                     bar.refresh()
                 results.append(run_once(sc, seed, progress, _log_dir(log_root, seed)))
+        started.set()
         return results
     from qbot_runtime.tools.jobs import pool_map
 
     by_seed = {}
     with tqdm(total=len(seeds), desc=f"{sc.name} ({jobs} jobs)", unit="run", disable=quiet) as bar:
         for seed, result in pool_map(_run_one, seeds, jobs, args=lambda s: ((sc, s, _log_dir(log_root, s)),)):
+            started.set()
             by_seed[seed] = result
             bar.update(1)
     return [by_seed[s] for s in seeds]
@@ -243,13 +255,16 @@ def cmd_sim(args) -> int:
     print(f"{sc.name}: {args.runs} run(s), seeds {seeds[0]}..{seeds[-1]}, {sc.sim.duration:g} s at "
           f"{sc.sim.dt * 1000:g} ms, N = {sc.particle_filter.particles}, trigger rule {rule}, {wall:.1f} s wall")
     print(format_table(rows, sc.paper_table, sc.paper_table_name))
+    if args.overrides and not sc.paper_table and load_scenario(args.config).paper_table:
+        print(f"(the --set values change the settings of {args.config}: its paper table is not shown beside them)")
     if args.log is not None:
         print(f"wrote trial logs to {args.log} (qbot report {args.log})")
     if args.json is not None:
         doc = {"runs": args.runs, "seed": seed0,
                "robots": [{"id": r.id, "fre_mean": r.fre_mean, "fre_std": r.fre_std,
                            "le_mean": r.le_mean, "le_std": r.le_std} for r in rows],
-               "wall_s": wall, "scenario": sc.name, "trigger_rule": sc.trigger.rule}
+               "wall_s": wall, "scenario": sc.name, "trigger_rule": sc.trigger.rule,
+               "overrides": list(args.overrides), "paper_table": sc.paper_table_name or None}
         _write(args.json, json.dumps(doc, indent=2) + "\n")
         print(f"wrote {args.json}")
     if args.plot is not None:

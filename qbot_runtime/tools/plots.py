@@ -54,14 +54,16 @@ def plot_runs(sc: Scenario, results, out_dir: Path) -> list[Path]:
         ax.set_xlabel("x (m)")
         ax.set_ylabel("y (m)")
     fig.colorbar(cs, ax=axes, shrink=0.6, label="signal strength f(x, r)")
-    fig.suptitle(f"{sc.name}: movement of {len(run.ids)} robots (seed {run.seed}); x = fused estimates p'_s")
+    kind = getattr(run, "kind", "seed")  # a simulated run's seed, or a trial's folder
+    fig.suptitle(f"{sc.name}: movement of {len(run.ids)} robots ({kind} {run.seed}); x = fused estimates p'_s")
     fig.savefig(paths[0], dpi=110)
     plt.close(fig)
 
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.5), constrained_layout=True)
     for i, rid in enumerate(run.ids):
         axes[0].plot(run.t, run.le_t[i], label=f"robot {rid}")
-    axes[0].set_title(f"LE_i(t), seed {run.seed}")
+    kind = getattr(run, "kind", "seed")
+    axes[0].set_title(f"LE_i(t), {kind} {run.seed}")
     n = min(len(r.t) for r in results)
     stack = np.stack([r.le_t[:, :n] for r in results])  # (runs, robots, K)
     t = run.t[:n]
@@ -70,7 +72,7 @@ def plot_runs(sc: Scenario, results, out_dir: Path) -> list[Path]:
         lo, hi = np.percentile(stack[:, i], [10, 90], axis=0)
         axes[1].plot(t, m, label=f"robot {rid} mean")
         axes[1].fill_between(t, lo, hi, alpha=0.2)
-    axes[1].set_title(f"LE_i(t) over {len(results)} run(s): mean, 10-90 % band")
+    axes[1].set_title(f"LE_i(t) over {len(results)} {'trial' if kind == 'trial' else 'run'}(s): mean, 10-90 % band")
     for ax in axes:
         ax.set_xlabel("t (s)")
         ax.set_ylabel("localisation error (m)")

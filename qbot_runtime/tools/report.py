@@ -91,7 +91,7 @@ def _trial_result(name: str, logs: list[dict]):
     hand = np.stack([interp(r["t_state"], r["hand"]) for r in logs])
     fused = np.stack([interp(r["t_est"], r["fused"]) if len(r["t_est"]) else np.full((len(grid), 2), np.nan)
                       for r in logs])
-    return SimpleNamespace(ids=[r["robot"] for r in logs], seed=name, t=grid - t0, hand=hand, fused=fused,
+    return SimpleNamespace(ids=[r["robot"] for r in logs], seed=name, kind="trial", t=grid - t0, hand=hand, fused=fused,
                            le_t=np.linalg.norm(fused - src, axis=2))
 
 
