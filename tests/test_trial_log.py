@@ -74,6 +74,7 @@ CHANNELS = ("/pose", "/signal", "/cmd")
 
 def write_many(path, n=600, **kw):
     sent = []
+    kw.setdefault("epoch", 0.0)  # the writer's t is UTC itself here: log_time == t, exactly
     with TrialLog(path, metadata={"config": {"robot": "id: 3\n", "scenario": "dt: 0.001\n"},
                                   "software": {"seed": 7}}, **kw) as log:
         for i in range(n):
@@ -105,7 +106,7 @@ def test_round_trip_of_every_value_type_on_several_channels(tmp_path, compressio
     assert lf.channels == {"/pose": 200, "/signal": 200, "/cmd": 200}
     assert lf.metadata["config"] == {"robot": "id: 3\n", "scenario": "dt: 0.001\n"}
     sw = lf.metadata["software"]
-    assert sw["seed"] == "7" and float(sw["start_unix_time"]) > 1e9 and "python" in sw
+    assert sw["seed"] == "7" and sw["log_time"] == "utc" and sw["simulated_epoch"] == "0.0" and "python" in sw
     assert lf.metadata["log_end"]["written"] == "600"
     check_same(list(lf.messages()), sent)
     check_same(list(lf.messages(["/signal"])), [s for s in sent if s[0] == "/signal"])
@@ -140,7 +141,7 @@ def test_nan_and_bytes_give_valid_json():
 
 def test_unencodable_messages_are_rejected_and_counted(tmp_path):
     path = tmp_path / "r.mcap"
-    with TrialLog(path) as log:
+    with TrialLog(path, epoch=0.0) as log:  # t is UTC here: -1 s is before 1970, refused
         log.write("/a", 1.0, {"ok": 1})
         log.write("/a", 2.0, {"bad": object()})
         log.write("/a", float("nan"), {"ok": 2})
@@ -330,7 +331,7 @@ def fuzz_log(tmp_path_factory):
     """A small log of many chunks, all channels registered in the first one."""
     path = tmp_path_factory.mktemp("fuzz") / "base.mcap"
     sent = []
-    with TrialLog(path, chunk_size=1024, flush_interval=1000.0) as log:
+    with TrialLog(path, chunk_size=1024, flush_interval=1000.0, epoch=0.0) as log:
         for i in range(400):
             ch = CHANNELS[i % 3]
             t = 5.0 + i * 0.001
@@ -473,7 +474,7 @@ def test_tlog_export_round_trips_bytes_and_times_and_pymavlink_reads_it(tmp_path
     path = tmp_path / "radio.mcap"
     packets = []
     with TrialLog(path) as log:
-        log.write("/pose", 50.0, {"x": 1.0})  # the log's first message sets the time origin
+        log.write("/pose", 50.0, {"x": 1.0})
         for i in range(40):
             msg = StateMessage(2, i * 0.01, (1.0 + i, 2.0), (0.1, -0.2), (5.0, 6.0), i, i)
             raw = tx.encode(msg)
@@ -485,12 +486,12 @@ def test_tlog_export_round_trips_bytes_and_times_and_pymavlink_reads_it(tmp_path
     res = export(path, "tlog", tmp_path / "out" / "radio.tlog")
     assert res.rows == {"/radio/rx": 20, "/radio/tx": 20} and res.skipped == 1
 
-    start_unix = float(open_log(path).metadata["software"]["start_unix_time"])
-    start_us = round(start_unix * 1e6)
+    sw = open_log(path).metadata["software"]
+    start_unix, start_clock = float(sw["start_unix_time"]), float(sw["start_clock"])
     blob, pos, stamps = res.out.read_bytes(), 0, []
     for t, raw, _ in packets:
         (us,) = struct.unpack_from(">Q", blob, pos)
-        assert us == start_us + round((t - 50.0) * 1e6)
+        assert abs(us - (t - start_clock + start_unix) * 1e6) <= 1  # the packet's UTC time, in us
         assert blob[pos + 8: pos + 8 + len(raw)] == raw
         stamps.append(us)
         pos += 8 + len(raw)
@@ -548,3 +549,29 @@ def test_bad_path_format_and_channel_give_one_clear_error(tmp_path):
     (tmp_path / "afile").write_text("x")
     with pytest.raises(ConfigError, match="must be a folder"):
         export(path, "csv", tmp_path / "afile")
+
+
+def test_log_time_is_utc_whatever_clock_the_writer_uses(tmp_path):
+    """A robot's monotonic clock and a simulation's declared epoch both give UTC log times."""
+    import time as _time
+
+    robot = tmp_path / "robot.mcap"
+    before = _time.time()
+    with TrialLog(robot) as log:  # time.monotonic, as qbot run uses it
+        log.write("/tick", _time.monotonic(), {"k": 0})
+    after = _time.time()
+    lf = open_log(robot)
+    (_, t, _), = list(lf.messages())
+    assert before - 0.01 <= t <= after + 0.01  # UTC seconds, not seconds since boot
+    sw = lf.metadata["software"]
+    assert sw["log_time"] == "utc" and "simulated_epoch" not in sw
+    sim = tmp_path / "sim.mcap"
+    epoch = 1_767_225_600.0  # 2026-01-01 00:00 UTC
+    with TrialLog(sim, epoch=epoch) as log:
+        log.write("/tick", 0.0, {"k": 0})
+        log.write("/tick", 20.0, {"k": 20000})
+    times = [t for _, t, _ in open_log(sim).messages()]
+    assert times == pytest.approx([epoch, epoch + 20.0], abs=1e-6)
+    assert open_log(sim).metadata["software"]["simulated_epoch"] == repr(epoch)
+    with pytest.raises(ConfigError, match="epoch"):
+        TrialLog(tmp_path / "bad.mcap", epoch=float("nan"))

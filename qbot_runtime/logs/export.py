@@ -15,8 +15,9 @@ Formats
     One file ``out`` of the radio traffic (channels ``/radio/tx`` and ``/radio/rx``, whose
     messages carry the packet as a hex string in field ``raw``), as MAVLink tools expect it:
     each record is an 8-byte big-endian count of microseconds since the Unix epoch followed by
-    the packet bytes. Epoch time = ``software.start_unix_time`` + (t - the log's first message
-    time), computed in integer microseconds.
+    the packet bytes, at the message's UTC time (older logs, whose times were the writer's
+    monotonic clock: ``software.start_unix_time`` + (t - the log's first message time)),
+    computed in integer microseconds.
 
 Errors are :class:`~qbot_runtime.errors.ConfigError` with one clear message: an unknown
 format or channel, an output that cannot be written, parquet without pyarrow.
@@ -241,12 +242,21 @@ def _export_parquet(log: LogFile, topics: list[str], out: Path) -> ExportResult:
     return ExportResult("parquet", out, files, rows, complete=log.complete)
 
 
-def tlog_start_us(log: LogFile) -> int:
-    """Epoch microseconds of the log's first message (``software.start_unix_time``).
+def utc_log(log: LogFile) -> bool:
+    """Whether the log's times are UTC (``software.log_time == "utc"``, every log since the
+    runtime wrote them so); older logs carry their writer's monotonic clock."""
+    return log.metadata.get(SOFTWARE, {}).get("log_time") == "utc"
 
-    Logs without ``start_unix_time`` map the log's clock directly (t seconds -> t * 1e6 us).
+
+def tlog_start_us(log: LogFile) -> int:
+    """Epoch microseconds of the log's first message.
+
+    A UTC log's time is the epoch time; an older log's is mapped through
+    ``software.start_unix_time``, and one without it directly (t seconds -> t * 1e6 us).
     """
     first = log.start_time or 0.0
+    if utc_log(log):
+        return round(first * 1e6)
     try:
         start_unix = float(log.metadata[SOFTWARE]["start_unix_time"])
         if not math.isfinite(start_unix):

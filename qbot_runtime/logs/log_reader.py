@@ -405,7 +405,14 @@ def log_info(path) -> dict:
 
 
 def _t(x: float | None) -> str:
-    return "-" if x is None else f"{x:.3f} s"
+    """A log time: UTC as ISO 8601 (times after 2001 are UTC seconds), else seconds."""
+    if x is None:
+        return "-"
+    if x > 1e9:
+        import datetime
+
+        return datetime.datetime.fromtimestamp(x, datetime.timezone.utc).isoformat(timespec="milliseconds")
+    return f"{x:.3f} s"
 
 
 def format_info(info: dict) -> str:

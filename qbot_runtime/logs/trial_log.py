@@ -15,11 +15,14 @@ An MCAP file (https://mcap.dev/spec), profile ``""``, written with the ``mcap`` 
   (keys the caller gave win, except the two start times). These are written and fsynced
   before :class:`TrialLog` returns, so even a log killed at once carries them.
 * Chunks (``compression``: ``"zstd"`` by default; ``"lz4"`` or None) holding, per channel, one
-  Schema record (encoding ``jsonschema``, name = the channel, data = a permissive object schema
-  ``{"title": channel, "type": "object", "additionalProperties": true}``) and one Channel
-  record (message encoding ``json``), both on first use, then the messages. A message's
-  ``log_time`` and ``publish_time`` are ``round(t * 1e9)`` ns (``round``, not ``int``: ``int``
-  truncates ``2.3 * 1e9`` to ``2299999999``); its data is compact UTF-8 JSON.
+  Schema record (encoding ``jsonschema``) and one Channel record (message encoding ``json``),
+  both on first use, then the messages. A message's ``log_time`` and ``publish_time`` are
+  **UTC** nanoseconds: the caller's time ``t`` (its monotonic clock; ``t`` stays in the
+  messages) mapped through the offset measured at open, ``round(t * 1e9) + round(unix_ref *
+  1e9) - round(clock_ref * 1e9)`` (``round``, not ``int``: ``int`` truncates ``2.3 * 1e9`` to
+  ``2299999999``), so logs of robots on several machines lie on one time axis as far as their
+  clocks agree. A simulated log declares its ``epoch`` (the UTC time of its clock's 0);
+  ``software.log_time`` is ``"utc"`` in every log written so.
 * On :meth:`TrialLog.close`: a Metadata record ``"log_end"`` (``end_unix_time`` and the
   :class:`TrialLogCounters` fields), DataEnd, the summary (schemas, channels, statistics,
   chunk and metadata indexes) and the footer. MCAP indexes metadata in the summary, so the
@@ -257,7 +260,10 @@ class TrialLog:
         Chunk compression; both codecs come with the ``mcap`` package's dependencies
         (``zstandard``, ``lz4`` wheels), no system library is needed.
     clock : callable
-        Monotonic seconds, used for the flush timer and ``start_clock``.
+        Monotonic seconds, used for the flush timer and (without ``epoch``) as the clock the
+        callers' times are read on: ``start_clock`` and the UTC offset are measured at open.
+    epoch : float, optional
+        For simulated logs: the UTC time (Unix seconds) of the callers' time 0.
 
     Raises
     ------
@@ -268,7 +274,7 @@ class TrialLog:
     def __init__(self, path, *, metadata: dict[str, dict[str, str]] | None = None,
                  flush_interval: float = 0.5, chunk_size: int = 1 << 20,
                  queue_size: int = 100_000, compression: str | None = "zstd",
-                 clock: Callable[[], float] = time.monotonic):
+                 clock: Callable[[], float] = time.monotonic, epoch: float | None = None):
         if Writer is None:
             raise ConfigError("trial logs need the 'mcap' package (pip install 'mcap>=1.6')")
         if not hasattr(Writer, "flush"):
@@ -287,7 +293,18 @@ class TrialLog:
         self.flush_interval = float(flush_interval)
         self.compression = None if _COMPRESSION[key] == "NONE" else key
         self._clock = clock
-        records = _metadata_records(metadata, clock(), time.time())
+        # log_time is UTC: the caller's time t maps to unix_ref + (t - clock_ref), in integer ns
+        if epoch is None:  # t is this clock's: the offset is measured now
+            clock_ref, unix_ref = clock(), time.time()
+        else:  # t is a simulated time whose 0 is the declared epoch
+            if isinstance(epoch, bool) or not (isinstance(epoch, (int, float)) and math.isfinite(epoch) and epoch >= 0):
+                raise ConfigError(f"epoch must be a Unix time in seconds, got {epoch!r}")
+            clock_ref, unix_ref = 0.0, float(epoch)
+        self._offset_ns = round(unix_ref * 1e9) - round(clock_ref * 1e9)
+        records = _metadata_records(metadata, clock_ref, unix_ref)
+        records[SOFTWARE]["log_time"] = "utc"  # log_time = UTC ns; the messages' t is the clock's
+        if epoch is not None:
+            records[SOFTWARE]["simulated_epoch"] = repr(float(epoch))
         self.metadata = records
         try:
             self._file = open(self.path, "wb")
@@ -476,7 +493,7 @@ class TrialLog:
         try:
             if not isinstance(channel, str) or not channel:
                 raise TypeError("channel must be a non-empty string")
-            ns = round(float(t) * 1e9)  # ValueError/OverflowError for NaN/inf
+            ns = round(float(t) * 1e9) + self._offset_ns  # ValueError/OverflowError for NaN/inf
             if ns < 0 or ns >= 1 << 64:
                 raise ValueError("time outside 0 .. 2**64 ns")
             data = encode_message(message)

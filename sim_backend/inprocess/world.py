@@ -19,7 +19,7 @@ import numpy as np
 from qbot_runtime.config.scenario import Scenario
 from qbot_runtime.algorithm.event_trigger import communication_frequency
 from qbot_runtime.runtime.failsafe import Mode
-from qbot_runtime.comm.mavlink_codec import SIGNING_EPOCH, MavlinkCodec
+from qbot_runtime.comm.mavlink_codec import MavlinkCodec
 from qbot_runtime.runtime.node import RobotNode
 from qbot_runtime.algorithm.robot import RobotCore
 from qbot_runtime.runtime.robot_runtime import Supervisor
@@ -30,8 +30,8 @@ from sim_backend.dynamics import QbotBody
 from sim_backend.results import RunResult, record_run
 
 
-#: simulated runs sign their packets as if they started at 2026-01-01 00:00 UTC
-SIM_SIGNING_START = SIGNING_EPOCH + 11 * 365.25 * 86400.0
+#: the UTC time of a simulated run's t = 0: its packets are signed, and its trial logs timed, from it
+SIM_SIGNING_START = 1_767_225_600.0  # 2026-01-01 00:00:00 UTC
 
 
 class World:
@@ -83,8 +83,9 @@ class World:
             log_dir = Path(log_dir)
             log_dir.mkdir(parents=True, exist_ok=True)
             for node, sq in zip(self.nodes, core_seqs):
+                # simulated time 0 is the declared epoch of every simulated trial (2026-01-01 UTC)
                 log = TrialLog(log_dir / f"robot{node.core.id}.mcap", metadata=metadata(scenario, node.core.id, sq),
-                               queue_size=1_000_000)
+                               queue_size=1_000_000, epoch=SIM_SIGNING_START)
                 self.loggers.append(RobotLogger(log, node.core))
         self.k = 0
         self.last_outputs = [None] * n
