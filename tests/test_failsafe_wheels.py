@@ -168,6 +168,8 @@ def test_sigstop_of_the_run_process_is_caught_by_the_guard(tmp_path):
     modes = [(m["to"], m["cause"]) for m in records if "to" in m]
     stop = modes.index(("STOP", "loop_stall"))  # (a loaded machine may add mocap_stale HOLDs around it)
     assert ("RUN", "restart") in modes[stop:]
+    from .log_checks import check_log_schemas
+    assert check_log_schemas(log)["/watchdog"] >= 1  # the guard's stop, typed like the rest
 
 
 def test_a_freeze_shorter_than_the_stall_limit_that_the_guard_catches_still_stops_the_run(tmp_path):

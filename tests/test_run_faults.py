@@ -24,6 +24,7 @@ from qbot_runtime.logs.log_reader import open_log
 from qbot_runtime.tools.replay import replay
 from sim_backend.emulators.emulate import Emulation
 
+from .log_checks import check_log_schemas
 from .test_failsafe_wheels import CONFIG, OVERRIDES, finish, speed, stopped_for, wait, zero_since
 
 
@@ -105,6 +106,9 @@ def test_lost_devices_are_reopened_while_the_robot_holds_or_stops(tmp_path):
     # the robot reported it in plain words at the end
     assert "sensor: 1 lost, 1 reopened" in out and "base: 1 lost, 1 reopened" in out
     assert "reading(s) outside the plausible range dropped" in out
+    # every record of the faults (device events, transitions, timing) has its typed schema
+    counts = check_log_schemas(log)
+    assert counts["/failsafe"] >= 12 and counts["/timing"] >= 3
     # the log holds what the failsafe judged: a replay takes the same decisions, tick by tick
     res = replay(log)
     assert res.identical and res.compared > 1000, res.as_dict()
@@ -211,3 +215,4 @@ def test_two_senders_with_one_id_are_loud_and_a_replay_is_refused(tmp_path):
     assert 3 not in senders  # the replayed capture never became a neighbour
     xs = {round(m["x"], 3) for m in heard if m["sender"] == 2}
     assert len(xs) == 1  # only the first source of id 2 was taken: no robot jumping 0.7 m
+    check_log_schemas(log)  # the id_conflict records too

@@ -24,6 +24,7 @@ from mcap.reader import make_reader
 from qbot_runtime.errors import ConfigError, QbotError
 from qbot_runtime.logs.export import export, format_export
 from qbot_runtime.logs.log_reader import format_info, log_info, open_log
+from qbot_runtime.logs.schemas import schema_for
 from qbot_runtime.logs.trial_log import TrialLog, encode_message
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -112,7 +113,7 @@ def test_round_trip_of_every_value_type_on_several_channels(tmp_path, compressio
     check_same(list(lf.messages(["/signal"])), [s for s in sent if s[0] == "/signal"])
     assert abs(lf.start_time - 1000.0) < 1e-9 and abs(lf.end_time - 1000.599) < 1e-9
 
-    # what other MCAP tools see: JSON messages, a JSON schema titled with the channel
+    # what other MCAP tools see: JSON messages, a JSON schema named like the channel's schema
     with open(path, "rb") as f:
         reader = make_reader(f)
         summary = reader.get_summary()
@@ -122,7 +123,7 @@ def test_round_trip_of_every_value_type_on_several_channels(tmp_path, compressio
             assert channel.message_encoding == "json"
             schema = summary.schemas[channel.schema_id]
             assert schema.encoding == "jsonschema"
-            assert json.loads(schema.data)["title"] == channel.topic
+            assert json.loads(schema.data)["title"] == schema.name == schema_for(channel.topic)[0]
         if compression:
             assert {ci.compression for ci in summary.chunk_indexes} == {compression}
         _, channel, message = next(reader.iter_messages())
@@ -421,7 +422,7 @@ def test_fuzz_garbage_never_raises_out_of_the_reader(fuzz_log, junk, where):
 
 # -- export ------------------------------------------------------------------------------------
 
-def test_csv_export_flattens_nested_fields(tmp_path):
+def test_csv_export_names_columns_after_fields(tmp_path):
     path = tmp_path / "e.mcap"
     _log, sent = write_many(path, n=30)
     res = export(path, "csv", tmp_path / "csv")
@@ -431,11 +432,12 @@ def test_csv_export_flattens_nested_fields(tmp_path):
         rows = list(csv.DictReader(f))
     first = [s for s in sent if s[0] == "/signal"][0]
     assert len(rows) == 10
-    assert float(rows[0]["log_time"]) == pytest.approx(first[1], abs=1e-9)
-    assert float(rows[0]["x"]) == first[2]["x"] and rows[0]["nan"] == ""
-    assert rows[0]["nested.a.b"] == str(first[2]["i"]) and rows[0]["nested.a.c.1.d"] == "e"
-    assert rows[0]["pos.0"] == repr(first[2]["pos"][0]) and rows[0]["raw"] == first[2]["raw"]
-    assert rows[0]["name"] == first[2]["name"]
+    assert float(rows[0]["utc"]) == pytest.approx(first[1], abs=1e-9)
+    assert float(rows[0]["x"]) == first[2]["x"]
+    assert "nan" not in rows[0] and "none" not in rows[0]  # never filled: no column
+    assert rows[0]["nested_a_b"] == str(first[2]["i"]) and json.loads(rows[0]["nested_a_c"]) == [True, {"d": "e"}]
+    assert rows[0]["pos_0"] == repr(first[2]["pos"][0]) and rows[0]["raw"] == first[2]["raw"]
+    assert rows[0]["name"] == first[2]["name"] and rows[0]["ok"] in ("true", "false")
     assert "wrote csv" in format_export(res)
 
 
@@ -448,11 +450,12 @@ def test_parquet_export_has_typed_columns(tmp_path):
     table = pq.read_table(res.files["/cmd"])
     assert table.num_rows == 10
     types = {f.name: str(f.type) for f in table.schema}
-    assert types["log_time"] == "double" and types["i"] == "int64" and types["ok"] == "bool"
-    assert types["name"] == "string" and types["x"] == "double" and types["nested.a.b"] == "int64"
+    assert types["utc"] == "double" and types["i"] == "int64" and types["ok"] == "bool"
+    assert types["name"] == "string" and types["x"] == "double" and types["nested_a_b"] == "int64"
+    assert "nan" not in types and "np_arr_0" in types
     row = table.slice(0, 1).to_pylist()[0]
     first = [s for s in sent if s[0] == "/cmd"][0]
-    assert row["i"] == first[2]["i"] and row["nan"] is None and row["np_arr.1"] is None
+    assert row["i"] == first[2]["i"] and row["np_arr_0"] == 1.0 and "np_arr_1" not in row  # always null
 
 
 def test_parquet_without_pyarrow_says_which_extra_to_install(tmp_path, monkeypatch):

@@ -135,7 +135,7 @@ class RobotCore:
         if self.neighbours.expire(t):
             self._u_dirty = True
 
-    def _linked(self, x_i) -> list[NeighbourEntry]:
+    def linked(self, x_i) -> list[NeighbourEntry]:
         """Neighbours with a_ij = 1: heard, and last known within the communication range."""
         out = []
         for n in self.neighbours:
@@ -185,7 +185,7 @@ class RobotCore:
 
         if self.timer is not None:
             self.timer.mark("estimation")
-        linked = self._linked(x_i)
+        linked = self.linked(x_i)
         senders = tuple(n.sender for n in linked)
         if senders != self._u_senders:  # the robot's own motion changed who it is linked to
             self._u_senders = senders

@@ -22,10 +22,19 @@ channel             rate          fields
                                   stops: t, device, event "guard_stop", detail
 ``/state``          decimated     t, pose [x, y, theta], nu, omega, hand, hand_velocity
 ``/signal``         per reading   t, value
-``/estimate``       decimated     t, p_s, fused, spread, leader, neighbours, events, samples
+``/estimate``       decimated     t, p_s, fused, spread, leader, neighbours, events, samples,
+                                  le (LE_i(t) of (37): distance of the fused estimate to the
+                                  scenario's source)
+``/scene``          10 Hz         Foxglove ``foxglove.SceneUpdate``: the robot's hand point,
+                                  fused estimate, leader, the source, and lines to the robots it
+                                  hears, in the frame ``arena``
+``/path``           1 Hz          Foxglove ``foxglove.PosesInFrame``: the hand point's path so
+                                  far (points 2 cm apart at least, at most 2 000, thinned evenly)
 ``/timing``         once a second stage p50/p99/max in us, achieved rate, overruns
 ``/summary``        at the end    events, samples, fre, fused, le, counters
 ==================  ============  ==========================================================
+
+Every channel's JSON Schema is in :mod:`qbot_runtime.logs.schemas`.
 
 Metadata records: ``config`` (the scenario as validated, as YAML, and the robot file) and
 ``software`` (version, Python, platform, robot id, seed).
@@ -45,6 +54,7 @@ from qbot_runtime.algorithm.event_trigger import communication_frequency
 from qbot_runtime.comm.packets import StateMessage
 from qbot_runtime.algorithm.robot import RobotCore, TickInput, TickOutput
 from qbot_runtime.config.schema import to_data
+from qbot_runtime.logs.schemas import poses_in_frame, scene_update
 
 
 def msg_fields(m: StateMessage) -> list:
@@ -114,13 +124,26 @@ def seed_sequence(record: str):
 
 
 class RobotLogger:
-    """Writes one robot's channels into a log with ``write(channel, t, dict)``."""
+    """Writes one robot's channels into a log with ``write(channel, t, dict)``.
 
-    def __init__(self, log, core: RobotCore, every: int = 10):
+    ``every``: ticks between /state and /estimate records; ``scene_period`` and
+    ``path_period``: seconds (of the tick time) between /scene and /path records."""
+
+    PATH_STEP = 0.02  #: m between the points kept on /path
+    PATH_POINTS = 2000  #: most points on /path; beyond, every other point is dropped
+
+    def __init__(self, log, core: RobotCore, every: int = 10, scene_period: float = 0.1,
+                 path_period: float = 1.0):
         self.log = log
         self.core = core
         self.every = max(1, every)
+        self.source = tuple(float(v) for v in core.sc.source)
         self.last_fused: list | None = None  #: p'_s of the last tick with a state, for /summary
+        self.scene_period, self.path_period = scene_period, path_period
+        self._next_scene = self._next_path = -math.inf
+        self._path: list[tuple[float, float]] = []
+        utc = getattr(log, "utc", None)
+        self._utc = utc if callable(utc) else float
 
     def tick(self, k: int, inp: TickInput, out: TickOutput, decision, command, restart: bool = False,
              rx=(), tx: bytes | None = None, devices: dict | None = None) -> None:
@@ -146,10 +169,33 @@ class RobotLogger:
             s = core.state
             log.write("/state", t, {"t": t, "pose": [s.x, s.y, s.theta], "nu": s.nu, "omega": s.omega,
                                     "hand": list(out.hand), "hand_velocity": list(out.hand_velocity)})
-            log.write("/estimate", t, {"t": t, "p_s": list(out.estimate), "fused": list(out.fused),
+            fused, src = out.fused, self.source
+            log.write("/estimate", t, {"t": t, "p_s": list(out.estimate), "fused": list(fused),
                                        "spread": core.pf.spread, "leader": None if out.leader is None else list(out.leader),
                                        "neighbours": out.neighbours, "events": core.trigger.events,
-                                       "samples": core.trigger.samples})
+                                       "samples": core.trigger.samples,
+                                       "le": math.hypot(fused[0] - src[0], fused[1] - src[1])})
+        if out.has_state:
+            self._visual(t, out)
+
+    def _visual(self, t: float, out: TickOutput) -> None:
+        """/scene and /path, the channels Foxglove's 3D panel draws."""
+        hand = (float(out.hand[0]), float(out.hand[1]))
+        if not all(map(math.isfinite, hand)):
+            return
+        path = self._path
+        if not path or math.hypot(hand[0] - path[-1][0], hand[1] - path[-1][1]) >= self.PATH_STEP:
+            path.append(hand)
+            if len(path) > self.PATH_POINTS:
+                del path[1:-1:2]  # thin evenly, keeping the start and the newest point
+        if t >= self._next_scene:
+            self._next_scene = t + self.scene_period
+            links = [(hand, n.msg.position) for n in self.core.linked(hand)]
+            self.log.write("/scene", t, scene_update(self._utc(t), self.core.id, hand, out.fused, out.leader,
+                                                     self.source, links))
+        if t >= self._next_path:
+            self._next_path = t + self.path_period
+            self.log.write("/path", t, poses_in_frame(self._utc(t), path))
 
     def transition(self, tr) -> None:
         self.log.write("/failsafe", tr.t, {"t": tr.t, "from": tr.from_mode.name, "to": tr.to_mode.name,

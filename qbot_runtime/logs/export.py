@@ -4,13 +4,20 @@ Formats
 -------
 ``csv``
     Folder ``out`` with one file per channel, named from the topic (``/radio/tx`` ->
-    ``radio.tx.csv``). First column ``log_time`` (seconds, ``repr`` precision), then the
-    flattened message fields in first-seen order: nested keys joined with ``.``, list items
-    by index (``pos.0``, ``pos.1``); a field a message lacks (or null) is an empty cell.
+    ``radio.tx.csv``), one row per message. First column ``utc`` (the message's log time in
+    UTC seconds, ``repr`` precision), then the message's fields in first-seen order, named
+    from the channel's JSON Schema (:mod:`qbot_runtime.logs.schemas`): nested keys joined
+    with ``_`` (``decoded_px``), the items of fixed-length arrays by their titles
+    (``pose_x``, ``pose_y``, ``pose_yaw``), variable-length arrays (``rx``, ``devices_lost``)
+    as one JSON text cell; the tick time is the column ``t``. A field a message lacks (or
+    null) is an empty cell; a column no message fills is left out. Without a schema (another
+    writer's log), lists of up to 8 scalars are split by index (``pos_0``). By default the
+    Foxglove drawings ``/scene`` and ``/path`` are left out (their numbers are those of
+    ``/state`` and ``/estimate``); ``channels`` names them to have them.
 ``parquet``
     The same tables, one ``.parquet`` file per channel (needs ``pyarrow``: the ``parquet``
-    extra). Column types: bool, int64, float64 (ints mixed with floats too) or string
-    (anything mixed); nulls allowed everywhere.
+    extra). Column types from the schema and the values: bool, int64, float64 (ints mixed
+    with floats too) or string (text, JSON text, anything mixed); nulls allowed everywhere.
 ``tlog``
     One file ``out`` of the radio traffic (channels ``/radio/tx`` and ``/radio/rx``, whose
     messages carry the packet as a hex string in field ``raw``), as MAVLink tools expect it:
@@ -82,15 +89,70 @@ def format_export(result: ExportResult) -> str:
     return "\n".join(lines)
 
 
-def _flatten(obj, prefix: str, out: dict) -> None:
+# -- tables: columns named after the fields ---------------------------------------------------
+
+def _resolve(schema):
+    """The non-null alternative of a nullable schema (``anyOf: [X, null]``), else itself."""
+    if not isinstance(schema, dict):
+        return None
+    for alt in schema.get("anyOf", ()):
+        if isinstance(alt, dict) and alt.get("type") != "null":
+            return alt
+    return schema
+
+
+def _is_container(schema) -> bool:
+    return isinstance(schema, dict) and (schema.get("type") == "object" or "prefixItems" in schema
+                                         or "properties" in schema)
+
+
+def _declared_kind(schema) -> str | None:
+    """The column kind a leaf schema declares (None when it declares none or several)."""
+    if not isinstance(schema, dict):
+        return None
+    if "enum" in schema:
+        return "str"
+    types = schema.get("type")
+    types = [types] if isinstance(types, str) else list(types or ())
+    types = [t for t in types if t != "null"]
+    if len(types) != 1:
+        return "str" if len(types) > 1 else None
+    return {"integer": "int", "number": "float", "boolean": "bool", "string": "str"}.get(types[0])
+
+
+def _join(prefix: str, name) -> str:
+    return f"{prefix}_{name}" if prefix else str(name)
+
+
+_SHORT_LIST = 8  # without a schema, lists of at most this many scalars become columns
+
+
+def _flatten(obj, schema, prefix: str, out: dict) -> None:
+    """``out[column] = (value, declared kind)``: objects by key and fixed-length arrays by
+    their items' titles (``pose_x``), joined with ``_``; variable-length arrays as one JSON
+    text column; a null object or array adds no column."""
+    schema = _resolve(schema)
     if isinstance(obj, dict):
+        props = schema.get("properties", {}) if isinstance(schema, dict) else {}
+        extra = schema.get("additionalProperties") if isinstance(schema, dict) else None
         for k, v in obj.items():
-            _flatten(v, f"{prefix}.{k}" if prefix else str(k), out)
+            sub = props.get(k, extra if isinstance(extra, dict) else None)
+            _flatten(v, sub, _join(prefix, k), out)
     elif isinstance(obj, list):
-        for i, v in enumerate(obj):
-            _flatten(v, f"{prefix}.{i}" if prefix else str(i), out)
+        items = schema.get("prefixItems") if isinstance(schema, dict) else None
+        if items is not None and len(obj) <= len(items):
+            for i, v in enumerate(obj):
+                _flatten(v, items[i], _join(prefix, items[i].get("title", i)), out)
+        elif schema is None and len(obj) <= _SHORT_LIST and not any(isinstance(v, (dict, list)) for v in obj):
+            for i, v in enumerate(obj):
+                _flatten(v, None, _join(prefix, i), out)
+        else:
+            out[prefix or "value"] = (json.dumps(obj, separators=(",", ":")), "str")
+    elif obj is None:
+        if not _is_container(schema):
+            out.setdefault(prefix or "value", (None, _declared_kind(schema)))
     else:
-        out[prefix] = obj
+        out[prefix or "value"] = (obj, _declared_kind(schema))
 
 
 def _file_stem(channel: str, used: set[str]) -> str:
@@ -102,9 +164,6 @@ def _file_stem(channel: str, used: set[str]) -> str:
         stem, n = f"{base}~{n}", n + 1
     used.add(stem)
     return stem
-
-
-_KIND_ORDER = ("bool", "int", "float", "str")
 
 
 def _kind(v) -> str | None:
@@ -119,44 +178,80 @@ def _kind(v) -> str | None:
     return "str"
 
 
-def _columns(log: LogFile, topics: list[str]):
-    """Pass 1: the flattened columns of each channel, in first-seen order, and their kinds."""
-    cols: dict[str, dict[str, set]] = {t: {} for t in topics}
-    for topic, _t, msg in log.messages(topics):
+def _column_kind(kinds: set) -> str:
+    """One kind for a column from the kinds its cells had (and the schema declared)."""
+    if kinds == {"bool"}:
+        return "bool"
+    if kinds == {"int"}:
+        return "int"
+    if kinds <= {"int", "float"}:
+        return "float"
+    return "str"
+
+
+@dataclass
+class _Table:
+    """One channel's columns: names in first-seen order and their kinds."""
+
+    columns: list[str]
+    kinds: dict[str, str]
+    time: str  #: the name of the UTC column
+
+
+def _rows(log: LogFile, topics):
+    """``(topic, utc_seconds, {column: (value, declared kind)})`` of every message."""
+    to_utc = _utc_of(log)
+    schemas = log.schemas
+    for topic, ts, msg in log.messages(topics):
         flat: dict = {}
-        _flatten(msg, "", flat)
-        known = cols[topic]
-        for k, v in flat.items():
-            kinds = known.setdefault(k, set())
+        _flatten(msg, schemas.get(topic), "", flat)
+        yield topic, to_utc(ts), flat
+
+
+def _tables(log: LogFile, topics: list[str]) -> dict[str, _Table]:
+    """Pass 1: every channel's columns; a column no message filled is left out."""
+    seen: dict[str, dict[str, set]] = {t: {} for t in topics}
+    for topic, _utc, flat in _rows(log, topics):
+        cols = seen[topic]
+        for k, (v, declared) in flat.items():
+            kinds = cols.setdefault(k, set())
             kind = _kind(v)
-            if kind:
+            if kind is not None:
                 kinds.add(kind)
-    return cols
+                if declared is not None:
+                    kinds.add(declared)
+    tables = {}
+    for t in topics:
+        cols = {k: _column_kind(kinds) for k, kinds in seen[t].items() if kinds}
+        time_name = "utc"
+        while time_name in cols:
+            time_name = "_" + time_name
+        tables[t] = _Table(list(cols), cols, time_name)
+    return tables
 
 
-def _time_column(cols: dict) -> str:
-    name = "log_time"
-    while name in cols:
-        name = "_" + name
-    return name
+def _default_topics(log: LogFile) -> list[str]:
+    """csv and parquet: every channel but the Foxglove drawings (``/scene``, ``/path``),
+    whose numbers are those of /state and /estimate; name them to have them."""
+    return [c for c in log.channels
+            if not str((log.schemas.get(c) or {}).get("title", "")).startswith("foxglove.")]
 
 
 def _export_csv(log: LogFile, topics: list[str], out: Path) -> ExportResult:
-    cols = _columns(log, topics)
+    tables = _tables(log, topics)
     used: set[str] = set()
     files = {t: out / f"{_file_stem(t, used)}.csv" for t in topics}
     rows = {t: 0 for t in topics}
-    handles, writers, order = {}, {}, {}
+    handles, writers = {}, {}
     try:
         for t in topics:
             handles[t] = open(files[t], "w", newline="", encoding="utf-8")
             writers[t] = csv.writer(handles[t])
-            order[t] = list(cols[t])
-            writers[t].writerow([_time_column(cols[t]), *order[t]])
-        for topic, ts, msg in log.messages(topics):
-            flat: dict = {}
-            _flatten(msg, "", flat)
-            writers[topic].writerow([repr(ts), *(_cell(flat.get(k)) for k in order[topic])])
+            writers[t].writerow([tables[t].time, *tables[t].columns])
+        for topic, utc, flat in _rows(log, topics):
+            table = tables[topic]
+            writers[topic].writerow([repr(utc), *(_cell(flat.get(k, (None,))[0], table.kinds[k])
+                                                  for k in table.columns)])
             rows[topic] += 1
     except OSError as exc:
         raise ConfigError(f"cannot write the export: {exc.strerror or exc}", source=str(out)) from None
@@ -166,32 +261,28 @@ def _export_csv(log: LogFile, topics: list[str], out: Path) -> ExportResult:
     return ExportResult("csv", out, files, rows, complete=log.complete)
 
 
-def _cell(v) -> str:
+def _cell(v, kind: str) -> str:
     if v is None:
         return ""
-    if isinstance(v, float):
-        return repr(v)
+    if kind == "float":
+        return repr(float(v))
+    if kind == "bool":
+        return "true" if v else "false"
+    if kind == "str" and not isinstance(v, str):
+        return json.dumps(v)
     return str(v)
 
 
-def _arrow_type(pa, kinds: set):
-    if not kinds:
-        return pa.float64()
-    if kinds == {"bool"}:
-        return pa.bool_()
-    if kinds == {"int"}:
-        return pa.int64()
-    if kinds <= {"int", "float"}:
-        return pa.float64()
-    return pa.string()
+def _arrow_type(pa, kind: str):
+    return {"bool": pa.bool_(), "int": pa.int64(), "float": pa.float64()}.get(kind, pa.string())
 
 
-def _convert(v, typ, pa):
+def _convert(v, kind: str):
     if v is None:
         return None
-    if typ == pa.string():
+    if kind == "str":
         return v if isinstance(v, str) else json.dumps(v)
-    if typ == pa.float64():
+    if kind == "float":
         return float(v)
     return v
 
@@ -201,33 +292,34 @@ def _export_parquet(log: LogFile, topics: list[str], out: Path) -> ExportResult:
         import pyarrow as pa
         import pyarrow.parquet as pq
     except ImportError:
-        raise ConfigError("parquet export needs pyarrow: install the 'parquet' extra "
-                          "(pip install 'qbot-runtime[parquet]')") from None
-    cols = _columns(log, topics)
+        raise ConfigError("parquet export needs pyarrow, the project's 'parquet' extra: in a clone of the "
+                          "project pip install -e '.[parquet]', else pip install 'pyarrow>=14'") from None
+    tables = _tables(log, topics)
     used: set[str] = set()
     files = {t: out / f"{_file_stem(t, used)}.parquet" for t in topics}
     rows = {t: 0 for t in topics}
     schemas, writers, batches = {}, {}, {}
     try:
         for t in topics:
-            fields = [pa.field(_time_column(cols[t]), pa.float64(), nullable=False)]
-            fields += [pa.field(k, _arrow_type(pa, kinds)) for k, kinds in cols[t].items()]
-            schemas[t] = pa.schema(fields)
+            table = tables[t]
+            fields = [pa.field(table.time, pa.float64(), nullable=False)]
+            fields += [pa.field(k, _arrow_type(pa, table.kinds[k])) for k in table.columns]
+            schemas[t] = pa.schema(fields, metadata={"channel": t, "time": "utc: UTC seconds of the log_time; "
+                                                                          "t: the robot's tick time, s"})
             writers[t] = pq.ParquetWriter(files[t], schemas[t])
             batches[t] = []
 
         def emit(t):
-            schema, batch = schemas[t], batches[t]
+            table, batch = tables[t], batches[t]
             arrays = [pa.array([r[0] for r in batch], pa.float64())]
-            for i, f in enumerate(list(schema)[1:], start=1):
-                arrays.append(pa.array([_convert(r[i], f.type, pa) for r in batch], f.type))
-            writers[t].write_batch(pa.record_batch(arrays, schema=schema))
+            for i, k in enumerate(table.columns, start=1):
+                kind = table.kinds[k]
+                arrays.append(pa.array([_convert(r[i], kind) for r in batch], _arrow_type(pa, kind)))
+            writers[t].write_batch(pa.record_batch(arrays, schema=schemas[t]))
             batch.clear()
 
-        for topic, ts, msg in log.messages(topics):
-            flat: dict = {}
-            _flatten(msg, "", flat)
-            batches[topic].append([ts, *(flat.get(k) for k in cols[topic])])
+        for topic, utc, flat in _rows(log, topics):
+            batches[topic].append([utc, *(flat.get(k, (None,))[0] for k in tables[topic].columns)])
             rows[topic] += 1
             if len(batches[topic]) >= _BATCH:
                 emit(topic)
@@ -264,6 +356,14 @@ def tlog_start_us(log: LogFile) -> int:
     except (KeyError, ValueError):
         return round(first * 1e6)
     return round(start_unix * 1e6)
+
+
+def _utc_of(log: LogFile):
+    """seconds of log time -> UTC seconds (the identity for a UTC log)."""
+    if utc_log(log):
+        return lambda ts: ts
+    start, first = tlog_start_us(log) / 1e6, log.start_time or 0.0
+    return lambda ts: start + (ts - first)
 
 
 def _export_tlog(log: LogFile, topics: list[str], out: Path) -> ExportResult:
@@ -326,7 +426,7 @@ def export(path, fmt: str, out=None, channels: Iterable[str] | str | None = None
     log = open_log(path)
     topics_set = log._topics(channels)
     if topics_set is None:
-        topics = [c for c in log.channels if fmt != "tlog" or c in RADIO_CHANNELS]
+        topics = [c for c in log.channels if c in RADIO_CHANNELS] if fmt == "tlog" else _default_topics(log)
         if fmt == "tlog" and not topics:
             raise ConfigError(f"no radio channels ({', '.join(RADIO_CHANNELS)}) in the log",
                               source=str(log.path))

@@ -40,7 +40,7 @@ from qbot_runtime.logs.trial_log import LOG_END, SOFTWARE
 try:
     from mcap.exceptions import EndOfFile
     from mcap.reader import SeekingReader
-    from mcap.records import Channel, Footer, Message, Metadata
+    from mcap.records import Channel, Footer, Message, Metadata, Schema
     from mcap.stream_reader import StreamReader
 except ImportError:  # pragma: no cover - reported by open_log
     StreamReader = None
@@ -58,6 +58,7 @@ _MAX_CHUNK_UNCOMPRESSED = 1 << 30  # a larger claimed size is damage, not data
 @dataclass
 class _ScanStats:
     counts: dict[str, int] = field(default_factory=dict)
+    schemas: dict[str, object] = field(default_factory=dict)  #: topic -> parsed JSON Schema (or None)
     start_ns: int | None = None
     end_ns: int | None = None
     metadata: dict[str, dict[str, str]] = field(default_factory=dict)
@@ -115,6 +116,7 @@ def _scan(path: Path, size: int, stats: _ScanStats, topics: set[str] | None = No
           ) -> Iterator[tuple[str, int, bytes]]:
     """Yield ``(topic, log_time_ns, data)`` of every recoverable message, filling ``stats``."""
     channels: dict[int, str] = {}
+    schemas: dict[int, object] = {}
     with open(path, "rb") as f:
         if size <= len(MAGIC):
             return
@@ -151,6 +153,9 @@ def _scan(path: Path, size: int, stats: _ScanStats, topics: set[str] | None = No
                     elif isinstance(rec, Channel):
                         channels[rec.id] = rec.topic
                         stats.counts.setdefault(rec.topic, 0)
+                        stats.schemas.setdefault(rec.topic, schemas.get(rec.schema_id))
+                    elif isinstance(rec, Schema):
+                        schemas[rec.id] = _parse_schema(rec.encoding, rec.data)
                     elif isinstance(rec, Metadata):
                         stats.metadata[rec.name] = dict(rec.metadata)
                     elif isinstance(rec, Footer):
@@ -184,6 +189,13 @@ def _check_path(path) -> tuple[Path, int]:
     return p, size
 
 
+def _parse_schema(encoding: str, data: bytes):
+    """A channel's JSON Schema as a dict (None for another encoding or bad JSON)."""
+    if encoding != "jsonschema":
+        return None
+    return _decode(data)
+
+
 def _decode(data: bytes):
     try:
         obj = json.loads(data)
@@ -208,6 +220,9 @@ class LogFile:
         The metadata records by name.
     channels : dict of str to int
         Message count per channel, in first-seen order.
+    schemas : dict of str to dict or None
+        Each channel's JSON Schema (None when the log has none for it or it is not JSON
+        Schema); the exports name their columns from it.
     start_time, end_time : float or None
         First and last message time, seconds (None when there is no message).
     recovered_messages : int
@@ -231,6 +246,7 @@ class LogFile:
             self.complete = self._stats.footer
         st = self._stats
         self.channels = dict(st.counts)
+        self.schemas = {t: st.schemas.get(t) for t in self.channels}
         self.metadata = st.metadata
         self.start_time = None if st.start_ns is None else st.start_ns / 1e9
         self.end_time = None if st.end_ns is None else st.end_ns / 1e9
@@ -259,8 +275,12 @@ class LogFile:
         stats = summary.statistics
         st = self._stats
         for cid in sorted(summary.channels):
-            topic = summary.channels[cid].topic
+            channel = summary.channels[cid]
+            topic = channel.topic
             st.counts[topic] = st.counts.get(topic, 0) + stats.channel_message_counts.get(cid, 0)
+            schema = summary.schemas.get(channel.schema_id)
+            if schema is not None:
+                st.schemas.setdefault(topic, _parse_schema(schema.encoding, schema.data))
         if stats.message_count:
             st.start_ns, st.end_ns = stats.message_start_time, stats.message_end_time
         st.metadata = metadata

@@ -15,8 +15,11 @@ An MCAP file (https://mcap.dev/spec), profile ``""``, written with the ``mcap`` 
   (keys the caller gave win, except the two start times). These are written and fsynced
   before :class:`TrialLog` returns, so even a log killed at once carries them.
 * Chunks (``compression``: ``"zstd"`` by default; ``"lz4"`` or None) holding, per channel, one
-  Schema record (encoding ``jsonschema``) and one Channel record (message encoding ``json``),
-  both on first use, then the messages. A message's ``log_time`` and ``publish_time`` are
+  Channel record (message encoding ``json``) and, per schema, one Schema record (encoding
+  ``jsonschema``), both on first use, then the messages. The schemas are those of
+  :mod:`qbot_runtime.logs.schemas` (every field typed and described; ``/scene`` is Foxglove's
+  ``foxglove.SceneUpdate``); a channel it does not know gets a permissive object schema
+  titled with the channel. A message's ``log_time`` and ``publish_time`` are
   **UTC** nanoseconds: the caller's time ``t`` (its monotonic clock; ``t`` stays in the
   messages) mapped through the offset measured at open, ``round(t * 1e9) + round(unix_ref *
   1e9) - round(clock_ref * 1e9)`` (``round``, not ``int``: ``int`` truncates ``2.3 * 1e9`` to
@@ -73,6 +76,7 @@ from pathlib import Path
 
 from qbot_runtime import __version__ as _QBOT_VERSION
 from qbot_runtime.errors import ConfigError, QbotError
+from qbot_runtime.logs.schemas import schema_for
 
 try:  # the mcap package is a dependency of the logging feature only
     import mcap
@@ -176,10 +180,6 @@ def encode_message(message: Mapping) -> bytes:
             raise ValueError("circular log message") from None
         text = json.dumps(cleaned, allow_nan=False, default=_default, separators=(",", ":"))
     return text.encode("utf-8")
-
-
-def _schema_for(channel: str) -> bytes:
-    return json.dumps({"title": channel, "type": "object", "additionalProperties": True}).encode()
 
 
 def _metadata_records(metadata, clock_now: float, unix_now: float) -> dict[str, dict[str, str]]:
@@ -332,6 +332,7 @@ class TrialLog:
         self._flushes = 0
         self._file_bytes = self._file.tell()
         self._channels: dict[str, int] = {}
+        self._schemas: dict[str, int] = {}
         self._error: BaseException | None = None
         self.error_time: float | None = None  #: ``clock()`` when writing first failed
         self._closed = False
@@ -341,6 +342,10 @@ class TrialLog:
         self._thread.start()
 
     # -- caller side ---------------------------------------------------------------------------
+    def utc(self, t: float) -> float:
+        """The UTC time (Unix seconds) of the caller's time ``t``: what ``log_time`` says."""
+        return (round(float(t) * 1e9) + self._offset_ns) / 1e9
+
     def write(self, channel: str, t: float, message: dict) -> None:
         """Queue one message; returns at once, from any thread, never raises.
 
@@ -502,7 +507,10 @@ class TrialLog:
             return
         cid = self._channels.get(channel)
         if cid is None:
-            sid = self._writer.register_schema(channel, SCHEMA_ENCODING, _schema_for(channel))
+            name, schema = schema_for(channel)
+            sid = self._schemas.get(name)
+            if sid is None:
+                sid = self._schemas[name] = self._writer.register_schema(name, SCHEMA_ENCODING, schema)
             cid = self._writer.register_channel(channel, MESSAGE_ENCODING, sid)
             self._channels[channel] = cid
         self._writer.add_message(cid, log_time=ns, data=data, publish_time=ns)

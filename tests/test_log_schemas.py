@@ -1,0 +1,145 @@
+"""Trial logs that the field's tools read: typed schemas, Foxglove's drawings, UTC times
+and tables with named, typed columns.
+
+A short simulated trial writes the same channels as a robot (``RobotLogger`` is shared);
+the logs of ``qbot run`` on the emulated devices (failsafe, watchdog, timing channels) are
+checked by the same helper in the tests that write them (test_run_faults).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pyarrow.csv as pacsv
+import pyarrow.parquet as pq
+import pytest
+from jsonschema import Draft202012Validator
+from mcap.reader import make_reader
+
+from qbot_runtime.logs.export import export
+from qbot_runtime.logs.log_reader import open_log
+from qbot_runtime.logs.schemas import CHANNELS, schema_for
+from sim_backend.inprocess.world import SIM_SIGNING_START, World
+
+from .conftest import short_case1
+from .log_checks import check_log_schemas
+
+
+@pytest.fixture(scope="module")
+def trial(tmp_path_factory):
+    """Three robots for 3 s, every channel logged."""
+    out = tmp_path_factory.mktemp("trial")
+    sc = short_case1()
+    World(sc, 5, log_dir=out).run()
+    return sc, out
+
+
+def test_every_channel_has_a_typed_schema_and_the_messages_validate(trial):
+    sc, out = trial
+    for r in sc.robots:
+        counts = check_log_schemas(out / f"robot{r.id}.mcap")
+        for channel in ("/tick", "/control", "/state", "/estimate", "/radio/tx", "/signal", "/scene", "/path",
+                        "/summary"):
+            assert counts[channel] > 0, (r.id, channel)
+
+
+def test_the_schemas_refuse_what_the_robot_never_writes():
+    def valid(channel, msg):
+        return Draft202012Validator(json.loads(schema_for(channel)[1])).is_valid(msg)
+
+    control = {"k": 1, "t": 0.1, "mode": "RUN", "command": [0.1, -0.1], "u": [0.0, 1.0], "g": 0.2, "fire": False}
+    assert valid("/control", control)
+    assert not valid("/control", {**control, "mode": "FLY"})
+    assert not valid("/control", {**control, "u": [0.0]})  # a 2-vector is two numbers
+    assert not valid("/control", {**control, "fire": "yes"})
+    assert valid("/control", {**control, "command": None, "g": None})  # stopped base; NaN is written null
+    state = {"t": 0.0, "pose": [1.0, 2.0, 0.5], "nu": 0.1, "omega": 0.0, "hand": [1.1, 2.0],
+             "hand_velocity": [0.1, 0.0]}
+    assert valid("/state", state) and not valid("/state", {**state, "pose": [1.0, 2.0]})
+    assert not valid("/state", {k: v for k, v in state.items() if k != "hand"})
+    assert not valid("/state", {**state, "extra": 1})  # every field is declared
+    # a channel the project does not know still gets a (permissive) schema with its name
+    name, data = schema_for("/my/notes")
+    assert name == "/my/notes" and json.loads(data)["additionalProperties"] is True
+    # every field of every channel carries a type
+    for channel, schema in CHANNELS.items():
+        Draft202012Validator.check_schema(schema)
+        for key, prop in schema["properties"].items():
+            assert set(prop) & {"type", "anyOf", "enum", "prefixItems"}, (channel, key)
+
+
+def test_foxglove_sees_the_robots_the_source_the_estimates_and_the_links(trial):
+    sc, out = trial
+    with open(out / "robot1.mcap", "rb") as f:
+        scenes, paths = [], []
+        for schema, channel, message in make_reader(f).iter_messages(topics=["/scene", "/path"]):
+            (scenes if channel.topic == "/scene" else paths).append((schema.name, message))
+    assert {s for s, _ in scenes} == {"foxglove.SceneUpdate"} and {s for s, _ in paths} == {"foxglove.PosesInFrame"}
+    assert 25 <= len(scenes) <= 35  # 10 Hz over 3 s
+    last = json.loads(scenes[-1][1].data)
+    entities = {e["id"]: e for e in last["entities"]}
+    assert set(entities) == {"robot1", "source"}
+    src = entities["source"]["spheres"][0]["pose"]["position"]
+    assert (src["x"], src["y"]) == tuple(sc.source)
+    robot = entities["robot1"]
+    assert len(robot["spheres"]) == 3  # hand point, fused estimate, leader (robot 1 is informed)
+    assert robot["lines"] and len(robot["lines"][0]["points"]) == 2 * 2  # links to robots 2 and 3
+    assert robot["frame_id"] == "arena" and robot["texts"][0]["text"] == "robot 1"
+    # the stamp is the message's UTC log time
+    stamp = robot["timestamp"]
+    assert stamp["sec"] * 10**9 + stamp["nsec"] == pytest.approx(scenes[-1][1].log_time, abs=1000)
+    # the path grows and follows the hand point of /state
+    path = json.loads(paths[-1][1].data)["poses"]
+    assert len(path) > len(json.loads(paths[0][1].data)["poses"]) > 0
+    hand = [m["hand"] for _, _, m in open_log(out / "robot1.mcap").messages(["/state"])]
+    end = path[-1]["position"]
+    assert min(math.hypot(end["x"] - h[0], end["y"] - h[1]) for h in hand) < 0.05
+
+
+def test_log_time_is_utc_from_the_declared_epoch(trial):
+    _sc, out = trial
+    log = open_log(out / "robot2.mcap")
+    assert log.metadata["software"]["log_time"] == "utc"
+    for _ch, ts, msg in log.messages(["/estimate"]):
+        assert ts == pytest.approx(SIM_SIGNING_START + msg["t"], abs=1e-6)
+
+
+def test_csv_and_parquet_columns_are_named_typed_and_never_empty(trial, tmp_path):
+    _sc, out = trial
+    log_path = out / "robot1.mcap"
+    counts = open_log(log_path).channels
+    csv_res = export(log_path, "csv", tmp_path / "csv")
+    pq_res = export(log_path, "parquet", tmp_path / "pq")
+    assert "/scene" not in csv_res.files and "/path" not in pq_res.files  # drawings: on request only
+    expect = {
+        "/tick": {"utc": "double", "k": "int64", "t": "double", "pose_t": "double", "pose_x": "double",
+                  "pose_y": "double", "pose_yaw": "double", "pose_valid": "bool", "wheels_left": "double",
+                  "wheels_right": "double", "reading_value": "double", "rx": "string", "restart": "bool"},
+        "/control": {"mode": "string", "command_tau_left": "double", "u_x": "double", "u_y": "double",
+                     "fire": "bool"},
+        "/state": {"pose_x": "double", "pose_y": "double", "pose_theta": "double", "hand_x": "double",
+                   "hand_velocity_y": "double"},
+        "/estimate": {"fused_x": "double", "leader_y": "double", "neighbours": "int64", "le": "double"},
+        "/radio/tx": {"raw": "string", "decoded_sender": "int64", "decoded_px": "double", "decoded_seq": "int64"},
+    }
+    for channel, columns in expect.items():
+        table = pq.read_table(pq_res.files[channel])
+        types = {f.name: str(f.type) for f in table.schema}
+        assert list(types)[:1] == ["utc"], channel
+        for name, typ in columns.items():
+            assert types.get(name) == typ, (channel, name, types.get(name))
+        assert not any("." in n or n.split("_")[-1].isdigit() for n in types), (channel, list(types))
+        assert table.num_rows == counts[channel]  # one row per message
+        for name in table.column_names:  # no column is empty
+            assert table.column(name).null_count < table.num_rows, (channel, name)
+        # the CSV has the same columns, and a reader types them the same way
+        csv_table = pacsv.read_csv(csv_res.files[channel])
+        assert csv_table.column_names == table.column_names
+        for name, typ in columns.items():
+            if typ in ("double", "bool") and name not in ("rx",):
+                assert str(csv_table.schema.field(name).type) == typ, (channel, name)
+    tick = pq.read_table(pq_res.files["/tick"]).to_pylist()
+    assert all(r["utc"] == pytest.approx(SIM_SIGNING_START + r["t"], abs=1e-6) for r in tick[:100])
+    heard = [json.loads(r["rx"]) for r in tick if r["rx"] != "[]"]
+    assert heard and len(heard[0][0]) == 10  # each packet: sender, time, x, y, vx, vy, px, py, events, seq
