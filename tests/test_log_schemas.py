@@ -143,3 +143,56 @@ def test_csv_and_parquet_columns_are_named_typed_and_never_empty(trial, tmp_path
     assert all(r["utc"] == pytest.approx(SIM_SIGNING_START + r["t"], abs=1e-6) for r in tick[:100])
     heard = [json.loads(r["rx"]) for r in tick if r["rx"] != "[]"]
     assert heard and len(heard[0][0]) == 10  # each packet: sender, time, x, y, vx, vy, px, py, events, seq
+
+
+def test_mavlogdump_and_mavutil_decode_the_exported_tlog_by_name(trial, tmp_path):
+    """The README's commands: ``qbot log export --format tlog`` (which installs the tool
+    dialect into pymavlink), then pymavlink's own ``mavlogdump.py --dialect qbot``."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    _sc, out = trial
+    tlog = tmp_path / "robot1.tlog"
+    exp = subprocess.run([sys.executable, "-m", "qbot_runtime.tools.cli", "log", "export", str(out / "robot1.mcap"),
+                          "--format", "tlog", "--out", str(tlog)], capture_output=True, text=True, timeout=120)
+    assert exp.returncode == 0, exp.stderr
+    assert f"mavlogdump.py --dialect qbot {tlog}" in exp.stdout
+    sent = [m["decoded"] for _, _, m in open_log(out / "robot1.mcap").messages(["/radio/tx", "/radio/rx"])]
+    dump = subprocess.run([sys.executable, str(Path(sys.executable).parent / "mavlogdump.py"), "--dialect", "qbot",
+                           str(tlog)], capture_output=True, text=True, timeout=120)
+    assert dump.returncode == 0, dump.stderr
+    lines = dump.stdout.splitlines()
+    assert len(lines) == len(sent) and all(": QBOT_STATE {" in ln for ln in lines)
+    assert lines[0].startswith("2026-01-01 00:00:00")  # the simulated trial's declared epoch, UTC
+    # mavutil, as an analysis script uses it (a fresh process: set_dialect is process-wide)
+    script = ("import sys\nfrom pymavlink import mavutil\n"
+              "c = mavutil.mavlink_connection(sys.argv[1], dialect='qbot')\n"
+              "while (m := c.recv_match(type='QBOT_STATE')) is not None:\n"
+              "    print(m.get_srcSystem(), m.x, m.y, m.px, m.events, round(m._timestamp, 3))\n")
+    got = subprocess.run([sys.executable, "-c", script, str(tlog)], capture_output=True, text=True, timeout=120,
+                         env={**__import__("os").environ, "MAVLINK20": "1"})
+    assert got.returncode == 0, got.stderr
+    rows = [ln.split() for ln in got.stdout.splitlines()]
+    assert len(rows) == len(sent)
+    for row, d in zip(rows[:200], sent):
+        assert int(row[0]) == d["sender"] and float(row[1]) == pytest.approx(d["x"], abs=1e-5)
+        assert float(row[3]) == pytest.approx(d["px"], abs=1e-5) and int(row[4]) == d["events"] % 256
+
+
+def test_the_tool_dialect_includes_minimal_and_is_rebuilt_when_stale(tmp_path):
+    import os
+
+    from qbot_runtime.comm import tool_dialect
+
+    with pytest.raises(Exception, match="minimal.xml"):
+        tool_dialect.install(tmp_path)  # a folder without pymavlink's minimal.xml
+    os.symlink(tool_dialect.pymavlink_dialect_dir() / "minimal.xml", tmp_path / "minimal.xml")
+    folder, changed = tool_dialect.install(tmp_path)
+    assert changed and tool_dialect.installed(tmp_path)
+    assert "<include>minimal.xml</include>" in (tmp_path / "qbot.xml").read_text()
+    assert tool_dialect.install(tmp_path) == (tmp_path, False)
+    (tmp_path / "qbot.xml").write_text("<mavlink/>")  # stale or edited: rebuilt
+    assert not tool_dialect.installed(tmp_path) and tool_dialect.install(tmp_path)[1]
+    py = (tmp_path / "qbot.py").read_text()
+    assert "MAVLINK_MSG_ID_QBOT_STATE = 42100" in py and "MAV_TYPE_FIXED_WING" in py

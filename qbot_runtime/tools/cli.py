@@ -138,6 +138,8 @@ def _parser() -> argparse.ArgumentParser:
     le.add_argument("--channels", default=None, help="comma-separated channel names (default: all)")
     le.add_argument("--out", type=Path, default=None, metavar="PATH",
                     help="folder (csv, parquet) or file (tlog) (default: beside the log, named after it)")
+    lsub.add_parser("dialect", help="install the qbot MAVLink dialect into pymavlink, for "
+                                    "'mavlogdump.py --dialect qbot FILE.tlog' (tlog exports do it too)")
 
     rp = sub.add_parser("replay", help="feed a log's inputs through the estimator and controller again")
     rp.add_argument("file", help="an MCAP trial log of this version")
@@ -404,8 +406,26 @@ def cmd_log(args) -> int:
 
     if args.log_command == "info":
         print(format_info(log_info(args.file)))
+    elif args.log_command == "dialect":
+        from qbot_runtime.comm import tool_dialect
+
+        folder, changed = tool_dialect.install()
+        print(f"{'installed' if changed else 'up to date:'} the '{tool_dialect.NAME}' MAVLink dialect in {folder}")
+        print(f"decode a tlog by message name: {tool_dialect.dump_command('FILE.tlog')}")
     else:
-        print(format_export(export(args.file, args.format, args.out, args.channels)))
+        res = export(args.file, args.format, args.out, args.channels)
+        print(format_export(res))
+        if res.fmt == "tlog":
+            from qbot_runtime.comm import tool_dialect
+
+            try:
+                folder, changed = tool_dialect.install()
+            except QbotError as exc:
+                print(f"(the MAVLink tools' dialect is not installed: {exc})", file=sys.stderr)
+            else:
+                if changed:
+                    print(f"installed the '{tool_dialect.NAME}' MAVLink dialect in {folder}")
+                print(f"decode by message name: {tool_dialect.dump_command(res.out)}")
     return 0
 
 
