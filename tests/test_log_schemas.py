@@ -196,3 +196,114 @@ def test_the_tool_dialect_includes_minimal_and_is_rebuilt_when_stale(tmp_path):
     assert not tool_dialect.installed(tmp_path) and tool_dialect.install(tmp_path)[1]
     py = (tmp_path / "qbot.py").read_text()
     assert "MAVLINK_MSG_ID_QBOT_STATE = 42100" in py and "MAV_TYPE_FIXED_WING" in py
+
+
+# -- one timeline: qbot log merge and the clock check -----------------------------------------
+
+def shifted_copy(src, dst, shift_s: float) -> None:
+    """``src`` as written by a robot whose clock was ``shift_s`` ahead: every log time moved."""
+    from mcap.writer import Writer
+
+    with open(src, "rb") as f, open(dst, "wb") as g:
+        reader = make_reader(f)
+        w = Writer(g)
+        w.start()
+        for rec in reader.iter_metadata():
+            w.add_metadata(rec.name, rec.metadata)
+        sids, cids = {}, {}
+        for schema, channel, m in reader.iter_messages(log_time_order=False):
+            if channel.topic not in cids:
+                sids.setdefault(schema.id, w.register_schema(schema.name, schema.encoding, schema.data))
+                cids[channel.topic] = w.register_channel(channel.topic, channel.message_encoding, sids[schema.id])
+            ns = m.log_time + round(shift_s * 1e9)
+            w.add_message(cids[channel.topic], log_time=ns, publish_time=ns, data=m.data)
+        w.finish()
+
+
+def test_merge_lays_the_robots_on_one_timeline_with_a_layout(trial, tmp_path):
+    from qbot_runtime.logs.team import foxglove_layout, merge
+
+    sc, out = trial
+    res = merge(out, tmp_path / "team.mcap")
+    assert set(res.robots) == {1, 2, 3} and not res.aligned and res.cut == []
+    # one simulation clock: the radio traffic measures no offset, to within a tick or two
+    for rid, o in res.clock.offsets.items():
+        assert abs(o) <= res.clock.bounds[rid] <= 2 * sc.sim.dt + 1e-6
+    assert res.clock.beyond_tolerance() == [] and res.clock.unmeasured == []
+    counts = check_log_schemas(res.out)  # the merged file's channels have their schemas too
+    for r in sc.robots:
+        assert counts[f"/robot{r.id}/estimate"] == open_log(out / f"robot{r.id}.mcap").channels["/estimate"]
+    assert counts["/arena"] == 1 and sum(counts.values()) == res.messages
+    merged = open_log(res.out)
+    assert merged.metadata["robot2/software"]["robot_id"] == "2" and "clock_check" in merged.metadata["merge"]
+    times = [ts for _, ts, _ in merged.messages()]
+    assert times == sorted(times)  # one timeline
+    # the layout: a 3D panel showing every robot's scene and path over the arena, LE_i(t) plotted
+    layout = json.loads(res.layout.read_text())
+    assert layout == foxglove_layout([1, 2, 3], {"x_min": sc.arena.x_min, "x_max": sc.arena.x_max,
+                                                 "y_min": sc.arena.y_min, "y_max": sc.arena.y_max})
+    topics = layout["configById"]["3D!team"]["topics"]
+    assert {"/arena", "/robot1/scene", "/robot3/path"} <= set(topics) and set(topics) <= set(counts)
+    le = [p["value"] for p in layout["configById"]["Plot!le"]["paths"]]
+    assert le == ["/robot1/estimate.le", "/robot2/estimate.le", "/robot3/estimate.le"]
+    # merging again replaces the team log and skips it as an input
+    again = merge(out, out / "team.mcap")
+    assert set(again.robots) == {1, 2, 3}
+    assert merge(out, tmp_path / "t2.mcap").robots == again.robots
+    (out / "team.mcap").unlink()
+    (out / "team.layout.json").unlink()
+
+
+def test_a_robot_clock_that_is_off_is_detected_warned_and_aligned(trial, tmp_path, capsys):
+    from qbot_runtime.logs.team import clock_check, find_team, merge
+    from qbot_runtime.tools.cli import main
+
+    sc, out = trial
+    logs = tmp_path / "trial"
+    logs.mkdir()
+    for r in sc.robots:
+        src = out / f"robot{r.id}.mcap"
+        if r.id == 2:
+            shifted_copy(src, logs / src.name, 0.25)  # robot 2's computer runs 250 ms ahead
+        else:
+            (logs / src.name).write_bytes(src.read_bytes())
+    check = clock_check(find_team(logs))
+    assert check.reference == 1
+    assert abs(check.offsets[2] - 0.25) <= check.bounds[2] <= 2 * sc.sim.dt + 1e-6
+    assert abs(check.offsets[3]) <= check.bounds[3]
+    assert check.beyond_tolerance() == [2] and "WARNING: robot(s) 2 beyond the 50 ms" in check.describe()
+    # within a larger tolerance, no warning
+    assert clock_check(find_team(logs), tolerance=0.3).beyond_tolerance() == []
+    # the report says so too
+    assert main(["report", str(logs)]) == 0
+    assert "WARNING: trial .:" in capsys.readouterr().out
+    # --align moves robot 2 back onto robot 1's timeline
+    raw = merge(logs, tmp_path / "raw.mcap")
+    fixed = merge(logs, tmp_path / "fixed.mcap", align=True)
+    assert fixed.aligned and not raw.aligned
+
+    def first_estimate(path, rid):
+        return next(ts for _, ts, _ in open_log(path).messages([f"/robot{rid}/estimate"]))
+
+    t1 = first_estimate(tmp_path / "fixed.mcap", 1)
+    assert first_estimate(tmp_path / "raw.mcap", 2) - t1 == pytest.approx(0.25, abs=1e-6)
+    assert abs(first_estimate(tmp_path / "fixed.mcap", 2) - t1) <= fixed.clock.bounds[2]
+
+
+def test_merge_refuses_what_is_not_one_trial(trial, tmp_path):
+    from qbot_runtime.errors import ConfigError
+    from qbot_runtime.logs.team import merge
+
+    _sc, out = trial
+    with pytest.raises(ConfigError, match="no .mcap logs"):
+        merge(tmp_path, tmp_path / "t.mcap")
+    nested = tmp_path / "trials" / "seed1"
+    nested.mkdir(parents=True)
+    (nested / "robot1.mcap").write_bytes((out / "robot1.mcap").read_bytes())
+    with pytest.raises(ConfigError, match="1 trial folder"):
+        merge(tmp_path / "trials", tmp_path / "t.mcap")
+    (nested / "copy.mcap").write_bytes((out / "robot1.mcap").read_bytes())
+    with pytest.raises(ConfigError, match="two logs of robot 1"):
+        merge(nested, tmp_path / "t.mcap")
+    with pytest.raises(ConfigError, match="one of the logs"):
+        merge(out, out / "robot1.mcap")

@@ -276,6 +276,22 @@ def test_sil_crashed_robot_is_reported_and_its_log_is_read_to_its_last_flush(sil
     assert "Robot 1" in out and "Robot 3" in out and "cut short" in out
 
 
+def test_sil_clocks_are_checked_from_the_radio_and_the_trial_merges(sil_trial, tmp_path):
+    """Three processes on one machine share its clock: the radio traffic over the emulated
+    XBee air (real serial latency) measures offsets within its own bound, well inside the
+    tolerance, and the trial with its crashed robot merges onto one timeline."""
+    from qbot_runtime.logs.team import TOLERANCE, merge
+
+    _robots, trial, _ = sil_trial
+    res = merge(trial, tmp_path / "team.mcap")
+    check = res.clock
+    assert set(check.offsets) == {1, 2, 3} and check.unmeasured == []
+    for rid, o in check.offsets.items():
+        assert abs(o) <= check.bounds[rid] < TOLERANCE, (rid, o, check.bounds)
+    assert res.cut == [3]  # killed: its recovered part is merged
+    assert {f"/robot{k}/estimate" for k in (1, 2, 3)} <= set(open_log(res.out).channels)
+
+
 def test_sigterm_stops_the_base_flushes_the_log_and_closes(tmp_path):
     import subprocess
     import sys

@@ -321,6 +321,10 @@ class LogFile:
         topics = self._topics(channels)
         return self._messages(topics)
 
+    def raw_messages(self, channels: Iterable[str] | str | None = None) -> Iterator[tuple[str, int, bytes]]:
+        """Iterate ``(channel, log_time_ns, message bytes)`` in the order written, undecoded."""
+        return self._raw(self._topics(channels))
+
     def _messages(self, topics):
         for topic, ns, data in self._raw(topics):
             obj = _decode(data)

@@ -138,6 +138,17 @@ def _parser() -> argparse.ArgumentParser:
     le.add_argument("--channels", default=None, help="comma-separated channel names (default: all)")
     le.add_argument("--out", type=Path, default=None, metavar="PATH",
                     help="folder (csv, parquet) or file (tlog) (default: beside the log, named after it)")
+    lm = lsub.add_parser("merge", help="the robot logs of one trial on one timeline, in one MCAP file for Foxglove, "
+                                       "with a layout; checks the robots' clocks against their radio traffic")
+    lm.add_argument("dir", help="the folder of one trial's robot logs")
+    lm.add_argument("--out", type=Path, default=None, metavar="PATH",
+                    help="the merged log (default: DIR/team.mcap; its layout beside it, team.layout.json)")
+    lm.add_argument("--align", action="store_true",
+                    help="shift each robot's times by its clock offset measured from the radio traffic "
+                         "(default: the times as logged, which assumes NTP- or PTP-synchronised clocks)")
+    lm.add_argument("--clock-tolerance", type=float, default=0.05, metavar="S",
+                    help="warn when a robot's clock is off by more than S seconds beyond what the "
+                         "measurement can tell (default: 0.05)")
     lsub.add_parser("dialect", help="install the qbot MAVLink dialect into pymavlink, for "
                                     "'mavlogdump.py --dialect qbot FILE.tlog' (tlog exports do it too)")
 
@@ -406,6 +417,14 @@ def cmd_log(args) -> int:
 
     if args.log_command == "info":
         print(format_info(log_info(args.file)))
+    elif args.log_command == "merge":
+        from qbot_runtime.logs.team import merge
+
+        out = args.out if args.out is not None else Path(args.dir) / "team.mcap"
+        res = merge(args.dir, out, align=args.align, tolerance=args.clock_tolerance,
+                    progress=_merge_progress())
+        print(res.describe())
+        return 0
     elif args.log_command == "dialect":
         from qbot_runtime.comm import tool_dialect
 
@@ -427,6 +446,26 @@ def cmd_log(args) -> int:
                     print(f"installed the '{tool_dialect.NAME}' MAVLink dialect in {folder}")
                 print(f"decode by message name: {tool_dialect.dump_command(res.out)}")
     return 0
+
+
+def _merge_progress():
+    """A tqdm bar on stderr for a long merge (none for short ones or when not a terminal)."""
+    from tqdm import tqdm
+
+    state = {}
+
+    def update(done: int, total: int) -> None:
+        bar = state.get("bar")
+        if bar is None:
+            if done >= total:
+                return
+            bar = state["bar"] = tqdm(total=total, unit="msg", unit_scale=True, desc="merging", leave=False,
+                                      disable=not sys.stderr.isatty())
+        bar.update(done - bar.n)
+        if done >= total:
+            bar.close()
+
+    return update
 
 
 def cmd_replay(args) -> int:

@@ -22,6 +22,7 @@ import numpy as np
 
 from qbot_runtime.errors import ConfigError
 from qbot_runtime.logs.log_reader import open_log
+from qbot_runtime.logs.team import TOLERANCE, clock_check, is_merged
 from qbot_runtime.algorithm.metrics import format_table, summarise
 
 
@@ -29,6 +30,8 @@ def read_robot_log(path: Path) -> dict:
     from qbot_runtime.tools.replay import load_from_log
 
     lf = open_log(path)
+    if is_merged(lf):
+        return None  # a team log of qbot log merge: its robots' own logs are beside it
     sc, rid, _seq = load_from_log(lf)
     src = np.asarray(sc.source, float)
     summary = None
@@ -58,7 +61,8 @@ def read_robot_log(path: Path) -> dict:
         le = float(np.hypot(*(np.asarray(fused[-1]) - src)))
     return {"robot": rid, "scenario": sc, "fre": fre, "le": float(le) if le is not None else math.nan,
             "t_est": np.asarray(t_est), "fused": np.asarray(fused).reshape(-1, 2),
-            "t_state": np.asarray(t_state), "hand": np.asarray(hand).reshape(-1, 2), "complete": lf.complete}
+            "t_state": np.asarray(t_state), "hand": np.asarray(hand).reshape(-1, 2), "complete": lf.complete,
+            "log": lf}
 
 
 def find_trials(root: Path) -> dict[str, list[Path]]:
@@ -158,6 +162,21 @@ def _folder(index: int, label: str) -> str:
     return f"{index}_" + (re.sub(r"[^A-Za-z0-9_.=-]+", "_", label).strip("._") or "scenario")
 
 
+def _clock_summary(clocks: dict) -> str:
+    """One line for the trials' clocks, and a warning per trial whose robots disagree."""
+    measured = {n: c for n, c in clocks.items() if len(c.offsets) > 1}
+    if not measured:
+        return "clocks: not checked (no radio traffic matched between robots' logs)"
+    worst = max((abs(o), n, k, c.bounds[k]) for n, c in measured.items() for k, o in c.offsets.items())
+    lines = [f"clocks (from the radio traffic, {len(measured)} of {len(clocks)} trial(s) measured): largest offset "
+             f"{1e3 * worst[0]:.1f} ms (+-{1e3 * worst[3]:.1f}), robot {worst[2]} in {worst[1]}; tolerance "
+             f"{1e3 * TOLERANCE:.0f} ms: the plots lay each trial's robots on one timeline"]
+    for n, c in measured.items():
+        if c.beyond_tolerance():
+            lines.append(f"  WARNING: trial {n}: {c.describe()}")
+    return "\n".join(lines)
+
+
 def report(root: Path, json_path: Path | None = None, plot_dir: Path | None = None) -> int:
     """Print the table of every scenario found under ``root``; JSON and plots on request.
 
@@ -167,7 +186,11 @@ def report(root: Path, json_path: Path | None = None, plot_dir: Path | None = No
     schema).
     """
     trials = find_trials(root)
-    per_trial = {name: [read_robot_log(p) for p in paths] for name, paths in trials.items()}
+    per_trial = {name: [r for r in (read_robot_log(p) for p in paths) if r is not None]
+                 for name, paths in trials.items()}
+    per_trial = {name: logs for name, logs in per_trial.items() if logs}
+    if not per_trial:
+        raise ConfigError("only merged team logs here, no robot logs", source=str(root))
     groups = _by_scenario(per_trial)
     cut = sum(not r["complete"] for logs in per_trial.values() for r in logs)
     print(f"{root}: {len(per_trial)} trial(s), {len(groups)} scenario(s)"
@@ -178,10 +201,13 @@ def report(root: Path, json_path: Path | None = None, plot_dir: Path | None = No
         ids, rows = _table(group)
         print(f"\nscenario {scenario_name}: {len(group)} trial(s), robots {ids}")
         print(format_table(rows, sc.paper_table, sc.paper_table_name))
+        clocks = {name: clock_check({r["robot"]: r["log"] for r in logs}) for name, logs in group.items()}
+        print(_clock_summary(clocks))
         docs.append({"runs": len(group), "seed": None,
                      "robots": [{"id": r.id, "fre_mean": r.fre_mean, "fre_std": r.fre_std,
                                  "le_mean": r.le_mean, "le_std": r.le_std} for r in rows],
-                     "wall_s": None, "scenario": scenario_name, "trials": list(group)})
+                     "wall_s": None, "scenario": scenario_name, "trials": list(group),
+                     "clocks": {name: c.as_dict() for name, c in clocks.items()}})
         if plot_dir is not None:
             from qbot_runtime.tools.plots import plot_runs
 
