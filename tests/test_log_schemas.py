@@ -307,3 +307,19 @@ def test_merge_refuses_what_is_not_one_trial(trial, tmp_path):
         merge(nested, tmp_path / "t.mcap")
     with pytest.raises(ConfigError, match="one of the logs"):
         merge(out, out / "robot1.mcap")
+
+
+def test_the_layout_in_docs_is_the_one_merge_writes_for_the_paper_experiment():
+    from pathlib import Path
+
+    from qbot_runtime.config.scenario import load_scenario
+    from qbot_runtime.logs.team import foxglove_layout
+
+    root = Path(__file__).resolve().parents[1]
+    sc = load_scenario(root / "config" / "paper_experiment.yaml")
+    a = sc.arena
+    expected = foxglove_layout([r.id for r in sc.robots],
+                               {"x_min": a.x_min, "x_max": a.x_max, "y_min": a.y_min, "y_max": a.y_max})
+    assert json.loads((root / "docs" / "foxglove-layout.json").read_text()) == expected
+    panels = expected["configById"]
+    assert panels["3D!team"]["followTf"] == "arena" and "Plot!le" in panels

@@ -156,10 +156,12 @@ def emulation(tmp_path):
     from sim_backend.emulators.emulate import Emulation
 
     # the loop shares this process with the emulators and a flooder takes a core: a starved
-    # loop's own 0.2 s stall rule (tested elsewhere) must not end the run here
+    # loop's own 0.2 s stall rule and a starved NatNet emulator thread's 50 ms stale poses
+    # (both tested elsewhere) must not end or pause the run here (1 run in 6 had a 2 ms
+    # mocap_stale HOLD with the defaults)
     with Emulation(CONFIG / "paper_experiment.yaml", tmp_path / "dev", seed=3,
                    overrides=["sim.dt=0.002", "particle_filter.particles=1000",
-                              "failsafe.watchdog_timeout=1.0"]) as emu:
+                              "failsafe.watchdog_timeout=1.0", "failsafe.mocap_stale=0.2"]) as emu:
         yield emu
 
 
@@ -200,7 +202,7 @@ def test_the_runtime_keeps_running_under_a_flood_and_accepts_none_of_it(emulatio
     c = codec.counters
     assert st.ticks > 0 and sent["sent"] > 10 * st.ticks  # the flood was far more than the loop could read
     # it completed and stayed in RUN throughout
-    assert rt.mode is Mode.RUN and rt.supervisor.failsafe.transition_count == 0
+    assert rt.mode is Mode.RUN and rt.supervisor.failsafe.transition_count == 0, rt.supervisor.failsafe.transitions
     # the flood reached the decoder and none of it was taken
     assert c.bad_signature > 0 and c.malformed > 0
     assert 0 < c.accepted == len(accepted) <= sent["legit_sent"] and c.unsigned_accepted == 0

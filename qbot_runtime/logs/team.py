@@ -1,5 +1,7 @@
 """One trial's robots on one timeline: clock checks from the radio traffic, ``qbot log merge``.
 
+(The clock assumption is docs/design.md section 9.)
+
 Each robot writes its own log on its own computer; ``log_time`` is UTC as that computer's
 clock tells it (:mod:`qbot_runtime.logs.trial_log`). Laying the logs of a trial on one time
 axis therefore assumes the robots' clocks agree: on real robots, NTP (or PTP) against one

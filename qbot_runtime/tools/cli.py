@@ -146,6 +146,8 @@ def _parser() -> argparse.ArgumentParser:
     lm.add_argument("--align", action="store_true",
                     help="shift each robot's times by its clock offset measured from the radio traffic "
                          "(default: the times as logged, which assumes NTP- or PTP-synchronised clocks)")
+    lm.add_argument("--plot", type=Path, default=None, metavar="PNG",
+                    help="also draw what the layout shows (arena, paths, estimates, LE_i(t)) into PNG (default: none)")
     lm.add_argument("--clock-tolerance", type=float, default=0.05, metavar="S",
                     help="warn when a robot's clock is off by more than S seconds beyond what the "
                          "measurement can tell (default: 0.05)")
@@ -424,6 +426,10 @@ def cmd_log(args) -> int:
         res = merge(args.dir, out, align=args.align, tolerance=args.clock_tolerance,
                     progress=_merge_progress())
         print(res.describe())
+        if args.plot is not None:
+            from qbot_runtime.tools.plots import plot_team
+
+            print(f"wrote {plot_team(res.out, args.plot)}")
         return 0
     elif args.log_command == "dialect":
         from qbot_runtime.comm import tool_dialect

@@ -82,3 +82,81 @@ def plot_runs(sc: Scenario, results, out_dir: Path) -> list[Path]:
     fig.savefig(paths[1], dpi=110)
     plt.close(fig)
     return paths
+
+
+def plot_team(merged, png: Path) -> Path:
+    """What the Foxglove layout of a merged trial shows, drawn from the merged file itself:
+    the arena top-down with each robot's path, its last hand point, fused estimate and links,
+    and the source; LE_i(t) and the broadcasts so far against the trial's UTC time."""
+    import re
+
+    from qbot_runtime.logs.log_reader import open_log
+    from qbot_runtime.logs.schemas import ROBOT_COLOURS
+
+    plt = _pyplot()
+    lf = open_log(merged)
+    t0 = lf.start_time or 0.0
+    paths, est, scene, arena = {}, {}, {}, None
+    for channel, ts, msg in lf.messages():
+        m = re.fullmatch(r"/robot(\d+)/(state|estimate|scene)", channel)
+        if channel == "/arena":
+            arena = msg
+        elif m:
+            rid, kind = int(m.group(1)), m.group(2)
+            if kind == "state":
+                paths.setdefault(rid, []).append(msg["hand"])
+            elif kind == "estimate":
+                est.setdefault(rid, []).append((ts - t0, msg.get("le"), msg.get("events")))
+            else:
+                scene[rid] = msg
+    fig = plt.figure(figsize=(12, 5.6), constrained_layout=True)
+    grid = fig.add_gridspec(2, 2, width_ratios=[1.1, 1])
+    ax = fig.add_subplot(grid[:, 0])
+    le_ax, ev_ax = fig.add_subplot(grid[0, 1]), fig.add_subplot(grid[1, 1], sharex=None)
+    if arena is not None:
+        for ent in arena["entities"]:
+            for line in ent["lines"]:
+                ax.plot([p["x"] for p in line["points"]], [p["y"] for p in line["points"]], color="0.6")
+            for s in ent["spheres"]:
+                ax.plot(s["pose"]["position"]["x"], s["pose"]["position"]["y"], "*", color="red", mec="k", ms=16,
+                        label="source", zorder=5)
+    for rid in sorted(paths):
+        colour = ROBOT_COLOURS[(rid - 1) % len(ROBOT_COLOURS)]
+        p = np.asarray(paths[rid], float)
+        ax.plot(p[:, 0], p[:, 1], "-", color=colour, lw=1.5, label=f"robot {rid}")
+        ent = next((e for e in scene.get(rid, {}).get("entities", []) if e["id"] == f"robot{rid}"), None)
+        if ent is not None:
+            for line in ent["lines"]:
+                pts = line["points"]
+                for a, b in zip(pts[::2], pts[1::2]):
+                    ax.plot([a["x"], b["x"]], [a["y"], b["y"]], ":", color=colour, lw=1)
+            spheres = ent["spheres"]
+            ax.plot(spheres[0]["pose"]["position"]["x"], spheres[0]["pose"]["position"]["y"], "o", color=colour, ms=9)
+            if len(spheres) > 1:
+                ax.plot(spheres[1]["pose"]["position"]["x"], spheres[1]["pose"]["position"]["y"], "x", color=colour,
+                        ms=8, mew=2)
+        e = np.asarray([(t, le if le is not None else np.nan, ev) for t, le, ev in est.get(rid, [])], float)
+        if len(e):
+            le_ax.plot(e[:, 0], e[:, 1], color=colour, label=f"LE_{rid}")
+            ev_ax.plot(e[:, 0], e[:, 2], color=colour, label=f"robot {rid}")
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_title("the arena: paths, hand points (o), fused estimates (x), links (:)", fontsize=10)
+    ax.legend(loc="best", fontsize=8)
+    start = __import__("datetime").datetime.fromtimestamp(t0, __import__("datetime").timezone.utc)
+    le_ax.set_yscale("log")
+    le_ax.set_ylabel("LE_i(t) (m)")
+    le_ax.set_title("/robot<i>/estimate.le")
+    ev_ax.set_ylabel("broadcasts so far")
+    ev_ax.set_title("/robot<i>/estimate.events")
+    ev_ax.set_xlabel(f"s since {start:%Y-%m-%d %H:%M:%S} UTC")
+    for a in (le_ax, ev_ax):
+        a.grid(True, which="both", alpha=0.3)
+        a.legend(fontsize=8)
+    fig.suptitle(f"{Path(merged).name}: one trial on one timeline")
+    png = Path(png)
+    png.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(png, dpi=100)
+    plt.close(fig)
+    return png

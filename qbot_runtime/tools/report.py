@@ -169,11 +169,13 @@ def _clock_summary(clocks: dict) -> str:
         return "clocks: not checked (no radio traffic matched between robots' logs)"
     worst = max((abs(o), n, k, c.bounds[k]) for n, c in measured.items() for k, o in c.offsets.items())
     lines = [f"clocks (from the radio traffic, {len(measured)} of {len(clocks)} trial(s) measured): largest offset "
-             f"{1e3 * worst[0]:.1f} ms (+-{1e3 * worst[3]:.1f}), robot {worst[2]} in {worst[1]}; tolerance "
-             f"{1e3 * TOLERANCE:.0f} ms: the plots lay each trial's robots on one timeline"]
-    for n, c in measured.items():
-        if c.beyond_tolerance():
-            lines.append(f"  WARNING: trial {n}: {c.describe()}")
+             f"{1e3 * worst[0]:.1f} ms (+-{1e3 * worst[3]:.1f}), robot {worst[2]}"
+             + ("" if worst[1] == "." else f" in {worst[1]}") + f"; tolerance {1e3 * TOLERANCE:.0f} ms"]
+    bad = [n for n, c in measured.items() if c.beyond_tolerance()]
+    lines[0] += (f": {len(bad)} trial(s) beyond it, whose robots the plots do not lay on one timeline" if bad
+                 else ": the plots lay each trial's robots on one timeline")
+    for n in bad:
+        lines.append(f"  WARNING: trial {n}: {measured[n].describe()}")
     return "\n".join(lines)
 
 
