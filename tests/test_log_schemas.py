@@ -89,8 +89,14 @@ def test_foxglove_sees_the_robots_the_source_the_estimates_and_the_links(trial):
     # the stamp is the message's UTC log time
     stamp = robot["timestamp"]
     assert stamp["sec"] * 10**9 + stamp["nsec"] == pytest.approx(scenes[-1][1].log_time, abs=1000)
-    # the path grows and follows the hand point of /state
-    path = json.loads(paths[-1][1].data)["poses"]
+    # the path (encoded incrementally) is what the reference builder writes, and it grows
+    # and follows the hand point of /state
+    from qbot_runtime.logs.schemas import poses_in_frame
+
+    doc = json.loads(paths[-1][1].data)
+    pts = [(p["position"]["x"], p["position"]["y"]) for p in doc["poses"]]
+    assert doc == poses_in_frame(paths[-1][1].log_time / 1e9, pts)
+    path = doc["poses"]
     assert len(path) > len(json.loads(paths[0][1].data)["poses"]) > 0
     hand = [m["hand"] for _, _, m in open_log(out / "robot1.mcap").messages(["/state"])]
     end = path[-1]["position"]

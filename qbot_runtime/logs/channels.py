@@ -54,7 +54,8 @@ from qbot_runtime.algorithm.event_trigger import communication_frequency
 from qbot_runtime.comm.packets import StateMessage
 from qbot_runtime.algorithm.robot import RobotCore, TickInput, TickOutput
 from qbot_runtime.config.schema import to_data
-from qbot_runtime.logs.schemas import poses_in_frame, scene_update
+from qbot_runtime.logs.schemas import scene_update, stamp
+from qbot_runtime.logs.trial_log import RawJSON
 
 
 def msg_fields(m: StateMessage) -> list:
@@ -142,6 +143,7 @@ class RobotLogger:
         self.scene_period, self.path_period = scene_period, path_period
         self._next_scene = self._next_path = -math.inf
         self._path: list[tuple[float, float]] = []
+        self._path_json: list[str] = []  # each point's pose, encoded once: /path costs a join a second
         utc = getattr(log, "utc", None)
         self._utc = utc if callable(utc) else float
 
@@ -186,8 +188,10 @@ class RobotLogger:
         path = self._path
         if not path or math.hypot(hand[0] - path[-1][0], hand[1] - path[-1][1]) >= self.PATH_STEP:
             path.append(hand)
+            self._path_json.append(_POSE_JSON % hand)
             if len(path) > self.PATH_POINTS:
                 del path[1:-1:2]  # thin evenly, keeping the start and the newest point
+                del self._path_json[1:-1:2]
         if t >= self._next_scene:
             self._next_scene = t + self.scene_period
             links = [(hand, n.msg.position) for n in self.core.linked(hand)]
@@ -195,7 +199,9 @@ class RobotLogger:
                                                      self.source, links))
         if t >= self._next_path:
             self._next_path = t + self.path_period
-            self.log.write("/path", t, poses_in_frame(self._utc(t), path))
+            ts = stamp(self._utc(t))
+            self.log.write("/path", t, RawJSON(('{"timestamp":{"sec":%d,"nsec":%d},"frame_id":"arena","poses":[%s]}'
+                                                % (ts["sec"], ts["nsec"], ",".join(self._path_json))).encode()))
 
     def transition(self, tr) -> None:
         self.log.write("/failsafe", tr.t, {"t": tr.t, "from": tr.from_mode.name, "to": tr.to_mode.name,
@@ -212,4 +218,6 @@ class RobotLogger:
         return doc
 
 
+#: one /path pose, as schemas.poses_in_frame writes it (a test holds them equal)
+_POSE_JSON = '{"position":{"x":%r,"y":%r,"z":0.0},"orientation":{"x":0.0,"y":0.0,"z":0.0,"w":1.0}}'
 _MSG_KEYS = ("sender", "time", "x", "y", "vx", "vy", "px", "py", "events", "seq")

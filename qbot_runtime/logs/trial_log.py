@@ -85,7 +85,7 @@ except ImportError:  # pragma: no cover - reported when a TrialLog is made
     mcap = None
     CompressionType = Writer = None
 
-__all__ = ["TrialLog", "TrialLogCounters", "TrialLogError", "encode_message", "SOFTWARE",
+__all__ = ["TrialLog", "TrialLogCounters", "TrialLogError", "RawJSON", "encode_message", "SOFTWARE",
            "LOG_END", "MESSAGE_ENCODING", "SCHEMA_ENCODING"]
 
 SOFTWARE = "software"  #: name of the metadata record with the start times and versions
@@ -94,6 +94,13 @@ MESSAGE_ENCODING = "json"
 SCHEMA_ENCODING = "jsonschema"
 
 _COMPRESSION = {"zstd": "ZSTD", "lz4": "LZ4", None: "NONE", "none": "NONE"}
+
+
+class RawJSON(bytes):
+    """A message its writer already encoded as compact UTF-8 JSON (an object): written as it
+    is, without a second encoding. For large messages built incrementally (``/path``)."""
+
+    __slots__ = ()
 
 
 class TrialLogError(QbotError):
@@ -355,8 +362,8 @@ class TrialLog:
             Topic, e.g. ``"/pose"``; its schema and channel are registered on first use.
         t : float
             Seconds of the loop's monotonic clock; log and publish time are ``round(t*1e9)`` ns.
-        message : dict
-            JSON-able fields (see the module docstring).
+        message : dict or RawJSON
+            JSON-able fields (see the module docstring), or the message already encoded.
         """
         if self._closed or self._error is not None:
             with self._lock:
@@ -501,7 +508,7 @@ class TrialLog:
             ns = round(float(t) * 1e9) + self._offset_ns  # ValueError/OverflowError for NaN/inf
             if ns < 0 or ns >= 1 << 64:
                 raise ValueError("time outside 0 .. 2**64 ns")
-            data = encode_message(message)
+            data = bytes(message) if isinstance(message, RawJSON) else encode_message(message)
         except (TypeError, ValueError, OverflowError, RecursionError):
             self._rejected += 1
             return
