@@ -80,6 +80,7 @@ def test_config_keys_lists_defaults(capsys):
 def test_every_option_of_every_command_says_what_it_does():
     import argparse
 
+    from qbot_runtime.tools import bench, bench_loop
     from qbot_runtime.tools.cli import _parser
 
     def parsers(p, path):
@@ -89,10 +90,16 @@ def test_every_option_of_every_command_says_what_it_does():
                 for name, sp in a.choices.items():
                     yield from parsers(sp, f"{path} {name}")
 
-    silent = [(path, a.dest) for path, p in parsers(_parser(), "qbot") for a in p._actions
-              if not isinstance(a, (argparse._HelpAction, argparse._SubParsersAction, argparse._VersionAction))
-              and not a.help]
-    assert silent == []
+    options = [(path, a) for root, name in ((_parser(), "qbot"), (bench._parser(), "bench"),
+                                             (bench_loop._parser(), "bench_loop"))
+               for path, p in parsers(root, name) for a in p._actions
+               if not isinstance(a, (argparse._HelpAction, argparse._SubParsersAction, argparse._VersionAction))]
+    assert [(path, a.dest) for path, a in options if not a.help] == []
+    # an option that is not required says its default (flags and positionals aside)
+    unsaid = [(path, a.dest) for path, a in options
+              if a.option_strings and not a.required and a.help != argparse.SUPPRESS and a.nargs != 0
+              and "default" not in a.help]
+    assert unsaid == []
 
 
 def test_a_closed_pipe_ends_quietly():

@@ -676,16 +676,20 @@ def write_json(doc: dict, path: str | Path) -> Path:
     return p
 
 
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m qbot_runtime.tools.bench", description=__doc__.splitlines()[0])
+    p.add_argument("--json", type=Path, default=None, metavar="PATH", help="write the results as JSON (default: none)")
+    p.add_argument("--quick", action="store_true", help="fewer calls, shorter horizons (about 20 s)")
+    p.add_argument("--plot", type=Path, default=None, metavar="DIR", help="write sil_cost.png into DIR (default: none)")
+    p.add_argument("--sizes", action="append", default=[], metavar="NAME=VALUE",
+                   help="change one size of the plan, e.g. pf_particles=1000,10000 or sil=3x10000x1.0 (repeatable; default: the full plan)")
+    p.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
+    return p
+
+
 def main(argv: list[str] | None = None) -> int:
     """``python -m qbot_runtime.tools.bench [--json PATH] [--quick] [--plot DIR]``."""
-    p = argparse.ArgumentParser(prog="python -m qbot_runtime.tools.bench", description=__doc__.splitlines()[0])
-    p.add_argument("--json", type=Path, default=None, metavar="PATH", help="write the results as JSON")
-    p.add_argument("--quick", action="store_true", help="fewer calls, shorter horizons (about 20 s)")
-    p.add_argument("--plot", type=Path, default=None, metavar="DIR", help="write sil_cost.png into DIR")
-    p.add_argument("--sizes", action="append", default=[], metavar="NAME=VALUE",
-                   help="change one size of the plan, e.g. pf_particles=1000,10000 or sil=3x10000x1.0 (repeatable)")
-    p.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
-    args = p.parse_args(argv)
+    args = _parser().parse_args(argv)
     if args.worker:
         return _worker_main()
     try:

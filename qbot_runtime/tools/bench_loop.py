@@ -282,22 +282,30 @@ def _udp_bench(config, tmp: Path, overrides: list, seconds: float, flood: str, l
     return {"loop_cpus": loop_cpus, "flood_cpu": other, **doc, **extra}
 
 
-def main(argv=None) -> int:
+def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m qbot_runtime.tools.bench_loop", description=__doc__.splitlines()[0])
-    p.add_argument("--config", type=Path, default=DEFAULT_CONFIG)
-    p.add_argument("--seconds", type=float, default=20.0)
-    p.add_argument("--particles", type=int, default=10000)
-    p.add_argument("--rate", type=float, default=1000.0)
-    p.add_argument("--radio", choices=("xbee", "udp"), default="xbee")
-    p.add_argument("--flood", choices=FLOODS, default="none", help="flood the robot's UDP radio (implies --radio udp)")
-    p.add_argument("--legit-rate", type=float, default=100.0, help="robot 2's genuine frames per second (UDP radio)")
+    p.add_argument("--config", type=Path, default=DEFAULT_CONFIG, metavar="YAML",
+                   help=f"the scenario whose robot 1 runs (default: config/{DEFAULT_CONFIG.name})")
+    p.add_argument("--seconds", type=float, default=20.0, metavar="S", help="how long the loop runs (default: 20)")
+    p.add_argument("--particles", type=int, default=10000, metavar="N", help="particles (default: 10000)")
+    p.add_argument("--rate", type=float, default=1000.0, metavar="HZ", help="loop rate, 1 / sim.dt (default: 1000)")
+    p.add_argument("--radio", choices=("xbee", "udp"), default="xbee",
+                   help="the robot's radio: the emulated XBee on a pty or a UDP socket on loopback (default: xbee)")
+    p.add_argument("--flood", choices=FLOODS, default="none",
+                   help="flood the robot's UDP radio (implies --radio udp; default: none)")
+    p.add_argument("--legit-rate", type=float, default=100.0,
+                   help="robot 2's genuine frames per second (UDP radio; default: 100)")
     p.add_argument("--flood-from", choices=("peer", "other"), default="peer",
                    help="the flood's source: robot 2's own address (spoofed, default) or another port")
-    p.add_argument("--seed", type=int, default=0, help="seed of the flood's random bytes and positions")
+    p.add_argument("--seed", type=int, default=0, help="seed of the flood's random bytes and positions (default: 0)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="a scenario override, as qbot sim --set")
-    p.add_argument("--json", type=Path, default=None)
-    a = p.parse_args(argv)
+                   help="a scenario override, as qbot sim --set (repeatable; default: none)")
+    p.add_argument("--json", type=Path, default=None, metavar="PATH", help="write the results as JSON (default: none)")
+    return p
+
+
+def main(argv=None) -> int:
+    a = _parser().parse_args(argv)
     doc = bench_loop(a.config, a.seconds, a.particles, a.rate, a.radio, a.flood, a.legit_rate, a.seed, a.flood_from,
                      a.overrides)
     print(f"{doc['ticks']} ticks in {a.seconds:g} s: achieved {doc['achieved_rate_hz']:.1f} Hz of {a.rate:g}, "

@@ -76,7 +76,7 @@ def _seconds_or_zero(text: str) -> float:
 
 #: where every command writes by default (``.gitignore`` covers it)
 OUT = Path("out")
-SET_HELP = "override a config key, e.g. --set particle_filter.particles=2000 (repeatable)"
+SET_HELP = "override a config key, e.g. --set particle_filter.particles=2000 (repeatable; default: none)"
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -178,7 +178,7 @@ def _parser() -> argparse.ArgumentParser:
     b.add_argument("--quick", action="store_true", help="fewer calls, shorter horizons (about 20 s)")
     b.add_argument("--plot", type=Path, default=None, metavar="DIR", help="write sil_cost.png into DIR (default: none)")
     b.add_argument("--sizes", action="append", default=[], metavar="NAME=VALUE",
-                   help="change one size, e.g. pf_particles=1000,10000 or sil=3x10000x1.0 (repeatable)")
+                   help="change one size, e.g. pf_particles=1000,10000 or sil=3x10000x1.0 (repeatable; default: the full plan)")
 
     w = sub.add_parser("sweep", help="run a grid of configurations, one table row per combination")
     w.add_argument("config", help="scenario YAML the grid overrides")
