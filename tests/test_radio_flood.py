@@ -139,6 +139,7 @@ print("ready", flush=True)
 sent = legit_sent = 0
 t0 = time.monotonic()
 i = 0
+batch = 0
 while time.monotonic() < t0 + seconds:  # one real frame of robot 2 among every 48 datagrams
     legit.sendto(codec.encode(StateMessage(2, 0.0, (x, y), (0.0, 0.0), (2.0, 2.0), legit_sent & 255,
                                            legit_sent & 255)), dest)
@@ -147,27 +148,54 @@ while time.monotonic() < t0 + seconds:  # one real frame of robot 2 among every 
         flood.sendto(pool[i], dest)
         i = (i + 1) % len(pool)
         sent += 1
+    batch += 1
+    if batch % 10 == 0:  # 480 datagrams per 4 ms: 120 000 a second, 60 times what the loop reads,
+        ahead = t0 + batch * 0.0004 - time.monotonic()  # without taking a whole core of the two
+        if ahead > 0:
+            time.sleep(ahead)
 print(json.dumps({"sent": sent, "legit_sent": legit_sent}), flush=True)
 """
 
 
 @pytest.fixture
 def emulation(tmp_path):
-    from sim_backend.emulators.emulate import Emulation
+    """The emulators in a process of their own (``qbot emulate``), as on a robot, where the mocap
+    server and the air are other machines and their threads do not share the robot's GIL.
+    The run keeps the default failsafe timeouts: a one-tick mocap_stale HOLD at the first tick
+    (1 run in 3 here, from the garbage collection just before the loop) was the runtime's own,
+    fixed by RobotRuntime.SETTLE.
 
-    # the loop shares this process with the emulators and a flooder takes a core: a starved
-    # loop's own 0.2 s stall rule and a starved NatNet emulator thread's 50 ms stale poses
-    # (both tested elsewhere) must not end or pause the run here (1 run in 6 had a 2 ms
-    # mocap_stale HOLD with the defaults)
-    with Emulation(CONFIG / "paper_experiment.yaml", tmp_path / "dev", seed=3,
-                   overrides=["sim.dt=0.002", "particle_filter.particles=1000",
-                              "failsafe.watchdog_timeout=1.0", "failsafe.mocap_stale=0.2"]) as emu:
-        yield emu
+    Yields the folder of the robot files ``qbot emulate`` wrote."""
+    import signal
+
+    out = tmp_path / "dev"
+    proc = subprocess.Popen([sys.executable, "-m", "qbot_runtime.tools.cli", "emulate",
+                             str(CONFIG / "paper_experiment.yaml"), "--out", str(out), "--seed", "3",
+                             "--set", "sim.dt=0.002", "--set", "particle_filter.particles=1000",
+                             "--set", "failsafe.watchdog_timeout=1.0"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 60
+        line = ""
+        while time.monotonic() < deadline:
+            line = proc.stdout.readline()
+            if line.strip() == "ready" or not line:
+                break
+        assert line.strip() == "ready", proc.stderr.read() if proc.poll() is not None else line
+        yield out
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGINT)
+            try:
+                proc.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
 
 
 def test_the_runtime_keeps_running_under_a_flood_and_accepts_none_of_it(emulation, tmp_path):
     port, peer_port = free_port(), free_port()
-    rc = load_robot_config(emulation.robot_files[1])
+    rc = load_robot_config(emulation / "robot1.yaml")
     devices = dataclasses.replace(rc.file.devices, radio=f"udp://127.0.0.1:{port}?peers=127.0.0.1:{peer_port}")
     path = rc.path.with_name("robot1-udp.yaml")
     path.write_text(dump_robot_file(dataclasses.replace(rc.file, devices=devices)))

@@ -161,6 +161,8 @@ def check_device_urls(rc: RobotConfig) -> dict[str, str]:
 class RobotRuntime:
     """One robot: devices, loop, failsafes, watchdog, log (see the module docstring)."""
 
+    SETTLE = 0.05  #: s between the garbage collection before the loop and its first tick
+
     def __init__(self, rc: RobotConfig, *, log_path: str | Path | None = None, clock=None,
                  seed: int | None = None, status: bool = True, out=sys.stderr):
         self.rc = rc
@@ -442,8 +444,12 @@ class RobotRuntime:
                 print(f"qbot run: warning: {why}", file=self.out)
         self.mode = Mode.RUN
         self.loop = FixedRateLoop(1.0 / self.sc.sim.dt, self.clock, self.tick)
-        self.watchdog.start()
         restore_gc = quiet_gc()
+        # the collection held the GIL for tens of ms, so the drivers' reader threads hold
+        # samples from before it: let them read what came since, or the first tick sees a
+        # pose older than mocap_stale and holds for a tick
+        time.sleep(self.SETTLE)
+        self.watchdog.start()
         try:
             self.stats = self.loop.run(duration=duration, stop_event=self.stop_event)
         except BaseException as exc:
