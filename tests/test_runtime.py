@@ -245,7 +245,8 @@ def sil_trial(tmp_path_factory):
         threading.Thread(target=later, daemon=True).start()
 
     robots, trial = run_sil(CONFIG / "paper_experiment.yaml", out, 6.0,
-                            overrides=["sim.dt=0.005", "particle_filter.particles=2000"], on_start=kill_robot3_later)
+                            overrides=["sim.dt=0.005", "particle_filter.particles=2000"], on_start=kill_robot3_later,
+                            station=False)  # robots that start by themselves (test_station_sil.py has the station)
     return robots, trial, killed
 
 

@@ -236,7 +236,8 @@ def test_chunks_are_closed_by_time_while_messages_arrive(tmp_path):
             return got == list(range(20))
 
         wait_for(readable, timeout=15.0, what="a timed chunk close")
-        assert log.counters.flushes >= 1
+        # the writer counts a flush once its write returned, so the copy may be readable a moment earlier
+        wait_for(lambda: log.counters.flushes >= 1, timeout=5.0, what="the flush counted")
 
 
 CHILD = r"""

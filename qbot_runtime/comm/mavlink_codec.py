@@ -126,6 +126,7 @@ from typing import Callable, Iterable
 
 from qbot_runtime.errors import ConfigError, PacketError
 from qbot_runtime.comm.packets import StateMessage
+from qbot_runtime.comm import station_messages as sm
 
 DIALECT_XML = Path(__file__).resolve().parent / "dialects" / "qbot.xml"
 CACHE_ENV = "QBOT_RUNTIME_CACHE_DIR"
@@ -189,6 +190,13 @@ class StalePacket(_FromSender):
         self.age = age
 
 
+class WrongSender(_FromSender):
+    """A message its sender may not send: a station message from a robot id, a robot's from
+    the station's id (see :mod:`qbot_runtime.comm.station_messages`)."""
+
+    reason = "wrong_sender"
+
+
 class UnknownSender(_FromSender):
     """A frame from a system id that is not in the team (checked before the signature)."""
 
@@ -224,12 +232,13 @@ class CodecCounters:
     stale: int = 0
     replayed: int = 0
     conflict: int = 0
+    wrong_sender: int = 0
     rebinds: int = 0  #: a robot id moved to another source after its first one fell silent (not a drop)
 
     @property
     def dropped(self) -> int:
         return (self.malformed + self.unknown_sender + self.unsigned + self.bad_signature + self.own_id
-                + self.stale + self.replayed + self.conflict)
+                + self.stale + self.replayed + self.conflict + self.wrong_sender)
 
     def as_dict(self) -> dict:
         return {**asdict(self), "dropped": self.dropped}
@@ -442,6 +451,14 @@ class MavlinkCodec:
         source (a sender that restarted on another port, counted in ``rebinds``).
     dialect : module, optional
         A module from :func:`load_dialect`; loaded (and generated if needed) when omitted.
+    station_id : int, optional
+        The station's system id: frames from it are accepted (it joins ``team``) but only
+        its messages, QBOT_STATION_HEARTBEAT and QBOT_COMMAND; a robot's id may send only
+        the robots' (:class:`WrongSender` otherwise). None: no station messages at all.
+    sender_keys : dict of int to bytes, optional
+        The key that verifies a given system id's frames instead of ``key`` (the robots verify
+        the station's frames with the station key; see docs/design.md section 10). Frames
+        are always signed with ``key``.
 
     Attributes
     ----------
@@ -454,7 +471,8 @@ class MavlinkCodec:
                  allow_unsigned: bool = False, clock: Callable[[], float] = time.time, *,
                  component_id: int = 1, new_stream_window_s: float | None = 60.0,
                  max_age_s: float | None = None, team: Iterable[int] | None = None,
-                 start: float | None = None, rebind_after_s: float = 1.0, dialect=None):
+                 start: float | None = None, rebind_after_s: float = 1.0, dialect=None,
+                 station_id: int | None = None, sender_keys: dict[int, bytes] | None = None):
         if not isinstance(system_id, int) or not 1 <= system_id <= 254:
             raise ConfigError(f"MAVLink system id {system_id!r} outside 1..254")
         if not isinstance(component_id, int) or not 1 <= component_id <= 255:
@@ -473,7 +491,16 @@ class MavlinkCodec:
         self.key, self.allow_unsigned, self.clock = key, allow_unsigned, clock
         self.new_stream_window = None if new_stream_window_s is None else int(new_stream_window_s * 1e5)
         self.max_age = None if max_age_s is None else int(max_age_s * 1e5)
+        self.station_id = None if station_id is None else int(station_id)
         self.team = None if team is None else frozenset(int(i) for i in team) | {system_id}
+        if self.team is not None and self.station_id is not None:
+            self.team = self.team | {self.station_id}
+        self.sender_keys = {}
+        for sid, k in (sender_keys or {}).items():
+            k = bytes(k)
+            if len(k) != KEY_SIZE:
+                raise ConfigError(f"signing key of system {sid} must be {KEY_SIZE} bytes, got {len(k)}")
+            self.sender_keys[int(sid)] = k
         self.start = self._wall_timestamp() if start is None else self._to_timestamp(start)
         self.rebind_after = float(rebind_after_s)
         self.counters = CodecCounters()
@@ -484,12 +511,16 @@ class MavlinkCodec:
         self._fields = self._msg_type.ordered_fieldnames
         self._crc_extra = bytes((self._msg_type.crc_extra,))
         self._payload_len = self._unpacker.size
+        # the team layer's messages (qbot_runtime.comm.station_messages): id -> (type, class)
+        self._others = {mid: (self._mod.mavlink_map[mid], cls) for mid, cls in sm.MESSAGE_TYPES.items()
+                        if mid in self._mod.mavlink_map}
         self._mav = self._mod.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
         if key is not None:
             self._mav.signing.secret_key = key
             self._mav.signing.link_id = link_id
             self._mav.signing.sign_outgoing = True
         self._tx_timestamp = 0  # last signing timestamp sent
+        self._other_seq = 0  # MAVLink sequence of the team layer's messages (a state's is the core's)
         self._seen_timestamp = 0  # newest timestamp accepted from anyone
         self._streams: dict[tuple[int, int, int], int] = {}
         self._bound: dict[int, list] = {}  # robot id -> [source, wall time it was last accepted from]
@@ -529,14 +560,17 @@ class MavlinkCodec:
         return max(wall, self._seen_timestamp, self._tx_timestamp)
 
     # -- encode --------------------------------------------------------------------------------
-    def encode(self, msg: StateMessage) -> bytes:
-        """One MAVLink 2 frame for ``msg`` (signed when the codec has a key).
+    def encode(self, msg) -> bytes:
+        """One MAVLink 2 frame for ``msg`` (signed when the codec has a key): a
+        :class:`StateMessage`, or a message of :mod:`~qbot_runtime.comm.station_messages`.
 
         Raises
         ------
         PacketError
             Non-finite or unrepresentable numbers, or a sender other than ``system_id``.
         """
+        if type(msg) is not StateMessage:
+            return self._encode_other(msg)
         if msg.sender != self.system_id:
             raise PacketError(f"message from robot {msg.sender} given to the codec of system {self.system_id}")
         try:
@@ -562,6 +596,29 @@ class MavlinkCodec:
             raise PacketError(f"cannot encode the state of robot {msg.sender}: {exc}") from None
         self.counters.encoded += 1
         return bytes(frame)
+
+    def _sign_and_pack(self, m, seq: int) -> bytes:
+        self._mav.seq = int(seq) & 0xFF
+        if self.key is not None:
+            self._tx_timestamp = max(self._local_timestamp(), self._tx_timestamp + 1)
+            self._mav.signing.timestamp = self._tx_timestamp
+        return bytes(m.pack(self._mav))
+
+    def _encode_other(self, msg) -> bytes:
+        entry = self._others.get(getattr(msg, "MSG_ID", None))
+        if entry is None:
+            raise PacketError(f"no message of this dialect for {type(msg).__name__}")
+        if msg.sender != self.system_id:
+            raise PacketError(f"message from system {msg.sender} given to the codec of system {self.system_id}")
+        msg_type = entry[0]
+        try:
+            m = msg_type(*msg.fields())
+            frame = self._sign_and_pack(m, self._other_seq)
+        except (struct.error, OverflowError, ValueError, TypeError) as exc:
+            raise PacketError(f"cannot encode {type(msg).__name__} of system {msg.sender}: {exc}") from None
+        self._other_seq = (self._other_seq + 1) & 0xFF
+        self.counters.encoded += 1
+        return frame
 
     # -- decode --------------------------------------------------------------------------------
     def _drop(self, exc: PacketError) -> PacketError:
@@ -603,24 +660,33 @@ class MavlinkCodec:
         if plen == 0 or n != expected:
             raise self._drop(MalformedPacket(f"frame of {n} bytes, its header says {expected}"))
         msg_id = id_lo | (id_hi << 16)
-        if msg_id != MSG_ID:
-            raise self._drop(MalformedPacket(f"message id {msg_id} is not QBOT_STATE ({MSG_ID})"))
+        if msg_id == MSG_ID:
+            other, payload_len, crc_extra = None, self._payload_len, self._crc_extra
+        else:
+            other = self._others.get(msg_id)
+            if other is None:
+                raise self._drop(MalformedPacket(f"message id {msg_id} is not of the qbot dialect"))
+            payload_len, crc_extra = other[0].unpacker.size, bytes((other[0].crc_extra,))
         if self.team is not None and sysid not in self.team:
             raise self._drop(UnknownSender(f"system {sysid} is not in the team", sysid, source))
+        from_station = sysid == self.station_id
+        if (msg_id in sm.STATION_MESSAGES) != from_station:
+            raise self._drop(WrongSender(f"message {msg_id} may not come from system {sysid}", sysid, source))
         # 2. the signature (one SHA-256 in C; it covers the CRC bytes, so it goes first)
         end = _HEADER_LEN + plen
         timestamp = None
-        if self.key is not None:
+        key = self.sender_keys.get(sysid, self.key) if self.sender_keys else self.key
+        if key is not None:
             if not signed:
                 if not self.allow_unsigned:
                     raise self._drop(UnsignedPacket(f"unsigned frame from system {sysid}"))
             else:
                 # signature first: a forged frame must not touch any stream state
-                if not hmac.compare_digest(buf[-6:], hashlib.sha256(self.key + buf[:-6]).digest()[:6]):
+                if not hmac.compare_digest(buf[-6:], hashlib.sha256(key + buf[:-6]).digest()[:6]):
                     raise self._drop(BadSignature(f"bad signature on a frame from system {sysid}"))
                 timestamp = int.from_bytes(buf[-12:-6], "little")
         crc = self._mod.x25crc(buf[1:end])
-        crc.accumulate(self._crc_extra)
+        crc.accumulate(crc_extra)
         if crc.crc != int.from_bytes(buf[end:end + 2], "little"):
             raise self._drop(MalformedPacket("CRC mismatch"))
         # 3. who and when: own id, freshness, replay, two sources for one id
@@ -649,11 +715,17 @@ class MavlinkCodec:
         if source:
             self._check_source(sysid, source)
 
-        payload = buf[_HEADER_LEN:end][:self._payload_len].ljust(self._payload_len, b"\0")
-        values = dict(zip(self._fields, self._unpacker.unpack(payload)))
-        position, estimate = (values["x"], values["y"]), (values["px"], values["py"])
-        if not all(math.isfinite(v) for v in (*position, *estimate)):
-            raise self._drop(MalformedPacket(f"non-finite state from system {sysid}"))
+        if other is not None:
+            msg = self._decode_other(other, buf[_HEADER_LEN:end], payload_len, sysid)
+        else:
+            payload = buf[_HEADER_LEN:end][:payload_len].ljust(payload_len, b"\0")
+            values = dict(zip(self._fields, self._unpacker.unpack(payload)))
+            position, estimate = (values["x"], values["y"]), (values["px"], values["py"])
+            if not all(math.isfinite(v) for v in (*position, *estimate)):
+                raise self._drop(MalformedPacket(f"non-finite state from system {sysid}"))
+            msg = StateMessage(sysid, values["time_boot_ms"] / 1000.0, position,
+                               (values["vx"] / 1000.0, values["vy"] / 1000.0), estimate,
+                               values["events"], seq)
 
         # accepted: now the stream and the id's source may move on
         if stream is not None:
@@ -664,9 +736,21 @@ class MavlinkCodec:
         if self.key is not None and not signed:
             self.counters.unsigned_accepted += 1
         self.counters.accepted += 1
-        return StateMessage(sysid, values["time_boot_ms"] / 1000.0, position,
-                            (values["vx"] / 1000.0, values["vy"] / 1000.0), estimate,
-                            values["events"], seq)
+        return msg
+
+    def _decode_other(self, other, payload: bytes, payload_len: int, sysid: int):
+        msg_type, cls = other
+        flat = msg_type.unpacker.unpack(payload[:payload_len].ljust(payload_len, b"\0"))
+        values, k = {}, 0
+        for name, length in zip(msg_type.ordered_fieldnames, msg_type.array_lengths):
+            if length and not isinstance(flat[k], bytes):  # a numeric array unpacks into its elements
+                values[name], k = flat[k:k + length], k + length
+            else:  # a number, or a char array (one bytes value)
+                values[name], k = flat[k], k + 1
+        try:
+            return cls.from_values(sysid, values)
+        except (ValueError, KeyError, TypeError) as exc:
+            raise self._drop(MalformedPacket(f"{msg_type.msgname} from system {sysid}: {exc}")) from None
 
     # -- one id, one source --------------------------------------------------------------------
     def _now(self) -> float:

@@ -14,6 +14,9 @@ One file per robot (``robot1.yaml``)::
       key_file: team.key                  # 32-byte MAVLink 2 signing key, relative to this file
       allow_unsigned: false
       max_age: 1.0                        # s; packets older (or newer) than this are dropped
+    station:                              # optional: a station-run trial (`qbot station`)
+      system_id: 250
+      key_file: station.key               # verifies the station's commands
 
 Loading is as strict as the scenario's: one ConfigError naming the file, key and reason,
 before any device is opened.
@@ -27,7 +30,7 @@ from pathlib import Path
 
 import yaml
 
-from qbot_runtime.config.scenario import Scenario, load_scenario, read_text
+from qbot_runtime.config.scenario import Scenario, load_scenario, read_mapping
 from qbot_runtime.errors import ConfigError
 from qbot_runtime.config.schema import build, key
 
@@ -49,12 +52,21 @@ class SecuritySection:
 
 
 @dataclass(frozen=True)
+class StationSection:
+    system_id: int = key(250, "the station's MAVLink system id (not a robot id)", (lambda v: 1 <= v <= 254, "must be in 1..254"))
+    key_file: str | None = key(None, "32-byte key that verifies the station's commands and heartbeat, relative to the robot file (a key apart from the team's: docs/design.md section 10); null = the team key")
+    status_rate: float = key(2.0, "robot status messages a second to the station (QBOT_STATUS, 66 bytes signed)", (lambda v: 0.1 <= v <= 20, "must be in [0.1, 20] Hz"))
+    info_every: int = key(10, "a QBOT_INFO (version, log file, uptime) after every this many statuses", (lambda v: 1 <= v <= 1000, "must be in 1..1000"))
+
+
+@dataclass(frozen=True)
 class RobotFile:
     robot_id: int = key(doc="this robot's id in the scenario")
     scenario: str = key(doc="the team's scenario file, relative to this file")
     devices: DevicesSection = key(doc="device URLs")
     overrides: list[str] = key([], "scenario overrides, dotted.key=value")
     security: SecuritySection = key(SecuritySection(), "packet signing")
+    station: StationSection | None = key(None, "the trial is run by a station (`qbot station`): wait with the motors at zero for its ARM and START, obey HOLD / STOP / RESTART, act on its lost heartbeat; null = no station, run from the start")
 
 
 @dataclass(frozen=True)
@@ -79,15 +91,7 @@ class RobotConfig:
 def load_robot_config(path: str | Path) -> RobotConfig:
     path = Path(path)
     source = str(path)
-    text = read_text(path)
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        where = f" at line {mark.line + 1}" if mark else ""
-        raise ConfigError(f"not valid YAML{where}", source=source) from None
-    if not isinstance(data, dict):
-        raise ConfigError("must be a YAML mapping of keys", source=source)
+    data = read_mapping(path)
     if "robot_id" not in data and "robots" in data:
         raise ConfigError("this is a scenario, not a robot file: give a robot file (robot_id, scenario, devices; "
                           "`qbot emulate` writes them)", source=source)
@@ -99,6 +103,9 @@ def load_robot_config(path: str | Path) -> RobotConfig:
     if rf.robot_id not in [r.id for r in sc.robots]:
         raise ConfigError(f"robot {rf.robot_id} is not in the scenario's team {[r.id for r in sc.robots]}",
                           source=source, key="robot_id")
+    if rf.station is not None and rf.station.system_id in [r.id for r in sc.robots]:
+        raise ConfigError(f"the station's system id {rf.station.system_id} is a robot's id", source=source,
+                          key="station.system_id")
     return RobotConfig(path, rf, sc)
 
 

@@ -71,6 +71,8 @@ class FailsafeConfig:
     reopen_max: float = key(5.0, "longest wait (s) between two tries to reopen a lost device", (seconds(600), "must be in (0, 600] s"))
     signal_min: float | None = key(None, "readings below this are invalid samples, not filter inputs; null: derived from the field over the arena")
     signal_max: float | None = key(None, "readings above this are invalid samples, not filter inputs; null: derived from the field over the arena")
+    station_timeout: float = key(1.0, "a station-run robot that has not heard the station's heartbeat for this long (s) once started: failsafe.station_lost (no station configured: off)", (seconds(60, 0.05), "must be in [0.05, 60] s"))
+    station_lost: Literal["hold", "stop"] = key("hold", "what the loss of the station's heartbeat does: 'hold' (u = 0 until it is heard again; a STOP after hold_timeout) or 'stop'")
 
     def validate(self):
         if not self.mocap_stale < self.mocap_timeout:
@@ -323,8 +325,9 @@ def read_text(path: str | Path) -> str:
         raise ConfigError(f"not UTF-8 text (byte 0x{data[exc.start]:02x} on line {line})", source=source) from None
 
 
-def load_scenario(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> Scenario:
-    """Read, override and validate a scenario file. Raises ConfigError with file and key."""
+def read_mapping(path: str | Path) -> dict:
+    """A configuration file's YAML mapping; ConfigError naming the file (and the line) when it
+    cannot be read, is not valid YAML or is not a mapping."""
     source = str(path)
     text = read_text(path)
     try:
@@ -336,6 +339,13 @@ def load_scenario(path: str | Path, overrides: list[str] | tuple[str, ...] = ())
         raise ConfigError(f"not valid YAML{where}: {problem}", source=source) from None
     if not isinstance(data, dict):
         raise ConfigError("must be a YAML mapping of keys", source=source)
+    return data
+
+
+def load_scenario(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> Scenario:
+    """Read, override and validate a scenario file. Raises ConfigError with file and key."""
+    source = str(path)
+    data = read_mapping(path)
     if not overrides:
         return build(Scenario, data, "", source)
     as_written = build(Scenario, copy.deepcopy(data), "", source)

@@ -111,6 +111,20 @@ CHANNELS: dict[str, dict] = {
     }, required=("t",)),
     "/watchdog": _object("qbot.Watchdog", "the watchdog thread or the guard process stopped the wheels", {
         "t": T, "event": STR, "stalls": INT, "device": STR, "detail": STR}, required=("t", "event")),
+    "/station": _object("qbot.StationEvent", "a station-run robot: a command and what it did, a phase change, "
+                                             "the station's heartbeat lost or back, the first moving tick", {
+        "t": T, "event": {"enum": ["command", "phase", "station_lost", "station_heard", "moving"]},
+        "phase": {"type": "string", "description": "the trial phase (after the event)"},
+        "command": STR, "session": {**INT, "description": "the sender's session (its start, Unix s)"},
+        "seq": {**INT, "description": "command sequence number"},
+        "targets": {"anyOf": [{"const": "all"}, {"type": "array", "items": INT}], "description": "robots addressed"},
+        "result": {"enum": ["done", "refused", "superseded"]},
+        "cause": {"type": ["string", "null"], "description": "why (a failsafe cause, not_armed, running...)"},
+        "start_time": _num("START: the start time, UTC s"),
+        "late_s": _num("START: how late it arrived after its start time, s (< 0: early)"),
+        "from": STR, "to": STR, "utc": _num("wall-clock time of the event, UTC s"),
+        "detail": STR,
+    }, required=("t", "event", "phase")),
     "/timing": _object("qbot.Timing", "the loop's timing, once a second", {
         "t": T, "stages": {"type": "object", "description": "per stage: count, p50_us, p99_us, max_us, mean_us",
                            "additionalProperties": {"type": "object", "additionalProperties": NUM}},
@@ -175,10 +189,54 @@ POSES_IN_FRAME = {
 CHANNELS["/scene"] = SCENE_UPDATE
 CHANNELS["/path"] = POSES_IN_FRAME
 
+# -- the station's log (qbot station): what it sent and heard; /robot<ID>/... share one schema each --
+TS = _num("the station's clock when the message was written, s (monotonic; the log time is UTC)")
+UTC = _num("wall-clock time, UTC s")
+_TARGETS = {"anyOf": [{"const": "all"}, {"type": "array", "items": INT}], "description": "robots addressed"}
+STATION_CHANNELS: dict[str, dict] = {
+    "/station/command": _object("qbot.StationCommandEvent", "a command: issued, a copy sent, done (every addressed "
+                                                            "robot answered) or timed out", {
+        "t": TS, "event": {"enum": ["issued", "sent", "done", "timed_out"]}, "seq": INT, "command": STR,
+        "targets": _TARGETS, "start_time": _num("START: the start time, UTC s (0: at once)"), "utc": UTC,
+        "copy": {**INT, "description": "copies sent so far"}, "sent": {**BOOL, "description": "the radio took it"},
+        "copies": INT, "missing": {"type": "array", "items": INT, "description": "addressed robots not yet answered"},
+        "ended": {"type": "array", "items": INT, "description": "addressed robots whose run ended first"},
+        "results": {"type": "object", "additionalProperties": STR, "description": "robot -> done, refused, superseded"},
+        "ack_after_s": {"type": "object", "additionalProperties": NUM, "description": "robot -> s from issue to its ack"},
+    }, required=("t", "event", "seq", "command", "utc")),
+    "/station/ack": _object("qbot.CommandAck", "a robot's acknowledgement as heard", {
+        "t": TS, "robot": INT, "session": INT, "seq": INT, "command": INT,
+        "result": {**INT, "description": "0 done, 1 refused, 2 superseded"},
+        "duplicate": {**BOOL, "description": "a resend the robot had already handled"},
+        "mode": {**INT, "description": "0 RUN, 1 HOLD, 2 STOP"}, "phase": {**INT, "description": "QBOT_PHASE"},
+        "cause": {"type": ["string", "null"]}, "utc": UTC,
+    }, required=("t", "robot", "session", "seq", "command", "result", "duplicate")),
+    "/station/heartbeat": _object("qbot.StationHeartbeat", "the station's heartbeat, once a second", {
+        "t": TS, "session": INT, "sent": {**INT, "description": "heartbeats so far"}, "last_seq": INT, "utc": UTC,
+    }, required=("t", "session", "sent")),
+    "/robot/status": _object("qbot.RobotStatus", "a robot's QBOT_STATUS as heard", {
+        "t": TS, "x": _num("m"), "y": _num("m"), "yaw": _num("rad"), "px": _num("fused estimate, m"),
+        "py": _num("fused estimate, m"), "events": INT, "overruns": INT, "fre": _num("fre_i so far, %"),
+        "battery_mv": {**INT, "description": "0 = unknown"}, "mode": STR, "phase": STR,
+        "cause": {"type": ["string", "null"]}, "flags": INT, "neighbours": INT, "time": _num("robot clock, s"),
+        "le": _num("LE_i against the scenario's source, m"),
+    }, required=("t", "mode", "phase")),
+    "/robot/info": _object("qbot.RobotInfo", "a robot's QBOT_INFO as heard", {
+        "t": TS, "uptime_s": INT, "version": STR, "log_name": STR}, required=("t", "uptime_s", "version", "log_name")),
+    "/robot/state": _object("qbot.HeardState", "a robot's state broadcast (an event of (16)) as heard", {
+        "t": TS, **{k: v for k, v in DECODED["properties"].items() if k != "sender"}},
+        required=("t", "x", "y", "px", "py", "events")),
+}
+CHANNELS.update(STATION_CHANNELS)
+
 
 def schema_for(channel: str) -> tuple[str, bytes]:
     """(schema name, JSON Schema bytes) of a channel; a permissive object for unknown ones."""
     schema = CHANNELS.get(channel)
+    if schema is None and channel.startswith("/robot"):  # the station's /robot<ID>/status ...
+        head, _, rest = channel[1:].partition("/")
+        if head[5:].isdigit():
+            schema = STATION_CHANNELS.get(f"/robot/{rest}")
     if schema is None:
         schema = {"title": channel, "type": "object", "additionalProperties": True}
     return schema["title"], json.dumps(schema, sort_keys=True).encode()

@@ -32,7 +32,9 @@ Merge
 whether the times were aligned), and ``/arena``: a ``foxglove.SceneUpdate`` with the
 arena's border and the source, once at the start. ``align=True`` shifts each robot's times
 by its measured offset (the messages' own ``t`` and the scene stamps stay as recorded).
-Beside it, ``<out>.layout.json``: a Foxglove layout for these robots
+The station's log (``qbot station``), when the trial folder has one, goes in too, unshifted,
+its channels under ``/station`` (``/station/command``, ``/station/robot<ID>/status``...) and
+its metadata as ``station/<name>``. Beside it, ``<out>.layout.json``: a Foxglove layout for these robots
 (:func:`foxglove_layout`).
 """
 
@@ -208,8 +210,8 @@ def find_team(folder) -> dict[int, LogFile]:
     team: dict[int, LogFile] = {}
     for p in paths:
         lf = open_log(p)
-        if is_merged(lf):
-            continue  # an earlier merge of this trial
+        if is_merged(lf) or is_station(lf):
+            continue  # an earlier merge of this trial; the station's log (merge() takes it apart)
         rid = _robot_id(lf)
         if rid in team:
             raise ConfigError(f"two logs of robot {rid}: {team[rid].path.name} and {p.name} (one trial per folder)",
@@ -218,6 +220,22 @@ def find_team(folder) -> dict[int, LogFile]:
     if not team:
         raise ConfigError("only merged logs in this folder, no robot logs", source=str(folder))
     return dict(sorted(team.items()))
+
+
+def is_station(lf: LogFile) -> bool:
+    """The log of ``qbot station`` (what the station sent and heard)."""
+    return "station" in lf.metadata
+
+
+def find_station(folder) -> LogFile | None:
+    """The station's log among a trial's files, if there is one (the newest, if several)."""
+    found = [lf for lf in (open_log(p) for p in sorted(Path(folder).glob("*.mcap")) if p.is_file()) if is_station(lf)]
+    return found[-1] if found else None
+
+
+def station_topic(topic: str) -> str:
+    """Where a station log's channel goes in a merged trial: under ``/station``."""
+    return topic if topic.startswith("/station/") else "/station" + topic
 
 
 def is_merged(lf: LogFile) -> bool:
@@ -262,7 +280,13 @@ def _hex(rgb) -> str:
     return "#" + "".join(f"{round(255 * c):02x}" for c in rgb)
 
 
-def foxglove_layout(ids, arena: dict | None = None) -> dict:
+#: the plots of a merged trial: (panel id, title, field under /robot<ID>/, legend)
+MERGED_PLOTS = (("Plot!le", "LE_i(t): distance of the fused estimate to the source, m", "estimate.le", "LE_{}"),
+                ("Plot!events", "broadcasts so far (events of (16))", "estimate.events", "robot {}"),
+                ("Plot!spread", "particle cloud spread, m", "estimate.spread", "robot {}"))
+
+
+def foxglove_layout(ids, arena: dict | None = None, plots=MERGED_PLOTS) -> dict:
     """A Foxglove layout for a merged trial of robots ``ids``: a top-down 3D view of the
     arena with every robot's scene and path, and plots of LE_i(t), fre_i's broadcasts and
     the failsafe modes' commanded torques. Import it in Foxglove (Layouts > Import)."""
@@ -296,18 +320,14 @@ def foxglove_layout(ids, arena: dict | None = None) -> dict:
                 "showXAxisLabels": True, "showYAxisLabels": True, "showLegend": True, "legendDisplay": "floating",
                 "isSynced": True, "xAxisVal": "timestamp"}
 
+    (p1, *_), (p2, *_), (p3, *_) = plots
     return {
-        "configById": {
-            "3D!team": three_d,
-            "Plot!le": plot("LE_i(t): distance of the fused estimate to the source, m", "estimate.le", "LE_{}"),
-            "Plot!events": plot("broadcasts so far (events of (16))", "estimate.events", "robot {}"),
-            "Plot!spread": plot("particle cloud spread, m", "estimate.spread", "robot {}"),
-        },
+        "configById": {"3D!team": three_d, **{pid: plot(title, field_, label) for pid, title, field_, label in plots}},
         "globalVariables": {}, "userNodes": {}, "linkedGlobalVariables": [],
         "playbackConfig": {"speed": 1.0},
         "layout": {"direction": "row", "first": "3D!team", "splitPercentage": 55,
-                   "second": {"direction": "column", "first": "Plot!le", "splitPercentage": 50,
-                              "second": {"direction": "column", "first": "Plot!events", "second": "Plot!spread"}}},
+                   "second": {"direction": "column", "first": p1, "splitPercentage": 50,
+                              "second": {"direction": "column", "first": p2, "second": p3}}},
     }
 
 
@@ -346,6 +366,7 @@ def merge(folder, out, align: bool = False, tolerance: float = TOLERANCE,
     if not (isinstance(tolerance, (int, float)) and math.isfinite(tolerance) and tolerance >= 0):
         raise ConfigError(f"the clock tolerance must be a number of seconds >= 0, got {tolerance!r}")
     team = find_team(folder)
+    station = find_station(folder)
     out = Path(out)
     if out.resolve() in {lf.path.resolve() for lf in team.values()}:
         raise ConfigError("the output is one of the logs being merged", source=str(out))
@@ -355,7 +376,7 @@ def merge(folder, out, align: bool = False, tolerance: float = TOLERANCE,
     first = next(iter(data.values()))
     arena, source = first.get("arena") or {}, first.get("source")
     layout_path = out.with_name(out.stem + ".layout.json")
-    total = sum(sum(lf.channels.values()) for lf in team.values())
+    total = sum(sum(lf.channels.values()) for lf in team.values()) + (sum(station.channels.values()) if station else 0)
     try:
         out.parent.mkdir(parents=True, exist_ok=True)
         f = open(out, "wb")
@@ -369,7 +390,11 @@ def merge(folder, out, align: bool = False, tolerance: float = TOLERANCE,
             for rid, lf in team.items():
                 for name, rec in lf.metadata.items():
                     w.add_metadata(f"robot{rid}/{name}", rec)
+            if station is not None:
+                for name, rec in station.metadata.items():
+                    w.add_metadata(f"station/{name}", rec)
             w.add_metadata(MERGE, {"robots": json.dumps({str(k): lf.path.name for k, lf in team.items()}),
+                                     "station": station.path.name if station is not None else "",
                                      "aligned": str(align).lower(), "clock_check": json.dumps(check.as_dict()),
                                      "clock_assumption": "robots' clocks synchronised (NTP or PTP on the lab network)"})
             schema_ids: dict[tuple[str, str], int] = {}
@@ -396,11 +421,18 @@ def merge(folder, out, align: bool = False, tolerance: float = TOLERANCE,
                 written += 1
 
             def stream(rid, lf):
+                shift = shift_ns.get(rid, 0)
                 for topic, ns, payload in lf.raw_messages():
-                    yield ns + (-shift_ns[rid]), rid, topic, ns, payload
+                    yield ns + (-shift), rid, topic, ns, payload
 
-            for new_ns, rid, topic, ns, payload in heapq.merge(*(stream(r, lf) for r, lf in team.items())):
-                cid = channel(f"/robot{rid}{topic}", team[rid].schemas.get(topic))
+            streams = [stream(r, lf) for r, lf in team.items()]
+            if station is not None:  # robot id 0: the station's log, its channels under /station
+                streams.append(stream(0, station))
+            for new_ns, rid, topic, ns, payload in heapq.merge(*streams):
+                if rid == 0:
+                    cid = channel(station_topic(topic), station.schemas.get(topic))
+                else:
+                    cid = channel(f"/robot{rid}{topic}", team[rid].schemas.get(topic))
                 w.add_message(cid, log_time=max(0, new_ns), publish_time=ns, data=payload)
                 written += 1
                 if progress is not None and written % 20000 == 0:

@@ -24,6 +24,7 @@ Rules (checked every tick, first matching row wins)
 condition                                               mode    cause
 ======================================================  ======  =====================
 ``finite`` false, or NaN/inf in a position or an age    STOP    ``non_finite``
+the station's STOP command (an e-stop)                  STOP    ``station_stop``
 the previous tick was ``watchdog_timeout`` (0.2 s) ago,  STOP    ``loop_stall``
 or the guard or the watchdog stopped the wheels
 position outside the arena grown by geofence_margin     STOP    ``geofence``
@@ -38,6 +39,9 @@ no valid pose yet since start                           HOLD    ``no_pose``
 the signal sensor failed (reopening)                    HOLD    ``sensor_lost``
 no signal sample for ``signal_timeout`` (1 s)           HOLD    ``signal_timeout``
 the radio failed (reopening)                            HOLD    ``radio_lost``
+no station heartbeat for ``station_timeout`` (1 s)      HOLD    ``station_lost``
+(``station_lost: stop``: a STOP)
+the station's HOLD command, until its RESTART           HOLD    ``station_hold``
 none of the above                                       RUN     (none)
 ======================================================  ======  =====================
 
@@ -46,6 +50,11 @@ watchdog take to stop the wheels (the tick gap, or either of them reporting a st
 guard counts from the last set-point, which can be a few ms older than the last tick); it
 does not drive off again by itself, the operator restarts it (which also re-arms the guard's
 latch). It holds on the one tick that saw it, so a restart is not refused for it.
+
+``station_stop`` holds on the tick the command is carried out (the STOP latches, like
+``loop_stall``); ``station_hold`` and ``station_lost`` hold as long as the station's hold or
+its silence lasts (only in a station-run trial, once started: see
+:mod:`qbot_runtime.runtime.station_link`).
 
 ``log_error`` is a STOP cause with ``log_error: stop`` and no cause at all with
 ``log_error: run`` (the robot runs on unlogged; the status line and exit status still say
@@ -117,6 +126,7 @@ class Cause(str, enum.Enum):
     """Why a mode was entered (the string value is what logs and status lines show)."""
 
     NON_FINITE = "non_finite"
+    STATION_STOP = "station_stop"  #: the station's STOP command
     LOOP_STALL = "loop_stall"
     GEOFENCE = "geofence"
     MOCAP_TIMEOUT = "mocap_timeout"
@@ -130,6 +140,8 @@ class Cause(str, enum.Enum):
     SENSOR_LOST = "sensor_lost"
     SIGNAL_TIMEOUT = "signal_timeout"
     RADIO_LOST = "radio_lost"
+    STATION_LOST = "station_lost"  #: no heartbeat from the station for failsafe.station_timeout
+    STATION_HOLD = "station_hold"  #: the station's HOLD command
     HOLD_TIMEOUT = "hold_timeout"  #: a HOLD lasted failsafe.hold_timeout
     CLEARED = "cleared"  #: HOLD -> RUN
     RESTART = "restart"  #: STOP -> RUN by the operator
@@ -139,10 +151,11 @@ class Cause(str, enum.Enum):
         return self.value
 
 
-STOP_CAUSES = frozenset({Cause.NON_FINITE, Cause.LOOP_STALL, Cause.GEOFENCE, Cause.MOCAP_TIMEOUT,
+STOP_CAUSES = frozenset({Cause.NON_FINITE, Cause.STATION_STOP, Cause.LOOP_STALL, Cause.GEOFENCE, Cause.MOCAP_TIMEOUT,
                          Cause.BASE_LOST, Cause.BASE_TIMEOUT})
 HOLD_CAUSES = frozenset({Cause.MOCAP_LOST, Cause.MOCAP_STALE, Cause.TRACKING_INVALID, Cause.NO_POSE,
-                         Cause.SENSOR_LOST, Cause.SIGNAL_TIMEOUT, Cause.RADIO_LOST})
+                         Cause.SENSOR_LOST, Cause.SIGNAL_TIMEOUT, Cause.RADIO_LOST, Cause.STATION_LOST,
+                         Cause.STATION_HOLD})
 #: the device kinds of Observation.lost and the cause each one's loss raises
 LOST_CAUSES = {"mocap": Cause.MOCAP_LOST, "sensor": Cause.SENSOR_LOST, "radio": Cause.RADIO_LOST,
                "base": Cause.BASE_LOST}
@@ -182,6 +195,12 @@ class Observation:
         seconds since the previous tick (None on the first).
     stalled
         the guard process or the watchdog thread stopped the wheels since the last tick.
+    station_stop
+        the station's STOP command is carried out on this tick.
+    station_hold
+        the station's HOLD command is in force.
+    station_lost
+        the station has not been heard for ``station_timeout`` (a started, station-run trial).
     """
 
     t: float
@@ -197,6 +216,9 @@ class Observation:
     log_ok: bool = True
     tick_gap: float | None = None
     stalled: bool = False
+    station_stop: bool = False
+    station_hold: bool = False
+    station_lost: bool = False
 
 
 @dataclass(frozen=True)
@@ -297,7 +319,8 @@ class Failsafe:
         self._t_first: float | None = None
         self._pose_seen = False
         self._mocap_bad_since: float | None = None
-        self._stop_causes = STOP_CAUSES | ({Cause.LOG_ERROR} if self.cfg.log_error == "stop" else set())
+        self._stop_causes = (STOP_CAUSES | ({Cause.LOG_ERROR} if self.cfg.log_error == "stop" else set())
+                             | ({Cause.STATION_LOST} if self.cfg.station_lost == "stop" else set()))
         self._hold_since: float | None = None
 
     @property
@@ -324,6 +347,8 @@ class Failsafe:
         position_ok = obs.position is not None and all_finite(obs.position)
         if not obs.finite or not all_finite(numbers) or (obs.position is not None and not position_ok):
             causes.append(Cause.NON_FINITE)
+        if obs.station_stop:
+            causes.append(Cause.STATION_STOP)
         if obs.stalled or (obs.tick_gap is not None and not obs.tick_gap < cfg.watchdog_timeout):
             causes.append(Cause.LOOP_STALL)
 
@@ -364,6 +389,10 @@ class Failsafe:
             causes.append(Cause.BASE_TIMEOUT)  # NaN counts as silent
         if not obs.log_ok and cfg.log_error != "run":
             causes.append(Cause.LOG_ERROR)
+        if obs.station_lost:
+            causes.append(Cause.STATION_LOST)
+        if obs.station_hold:
+            causes.append(Cause.STATION_HOLD)
 
         return tuple(sorted(set(causes), key=_RANK.__getitem__))
 

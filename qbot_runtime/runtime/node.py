@@ -21,6 +21,7 @@ import inspect
 import math
 
 from qbot_runtime.errors import PacketError
+from qbot_runtime.comm.packets import StateMessage
 from qbot_runtime.ports import Mocap, MotorBase, Radio, SignalSensor
 from qbot_runtime.algorithm.robot import RobotCore, TickInput, TickOutput
 
@@ -41,7 +42,8 @@ class RobotNode:
         except (TypeError, ValueError):
             self._poll_takes_limit = False
         self.unsent = 0
-        self.last_rx: list = []  #: (raw bytes, decoded message) of the packets of the last sense()
+        self.last_rx: list = []  #: (raw bytes, decoded message) of the state packets of the last sense()
+        self.other_rx: list = []  #: the team layer's messages of the last sense() (station, robot statuses)
         self.stopped = False  #: the base was told to stop and has had no command since
         self._stop_told = -math.inf  # when the base was last told to stop
 
@@ -50,6 +52,7 @@ class RobotNode:
         and counted)."""
         messages = []
         self.last_rx = []
+        self.other_rx = []
         budget = self.rx_budget
         frames = self.radio.poll(limit=budget) if self._poll_takes_limit else self.radio.poll()
         if len(frames) > budget:
@@ -62,8 +65,11 @@ class RobotNode:
             except PacketError:
                 self.bad_packets += 1
                 continue
-            messages.append(msg)
-            self.last_rx.append((payload, msg))
+            if type(msg) is StateMessage:
+                messages.append(msg)
+                self.last_rx.append((payload, msg))
+            else:
+                self.other_rx.append(msg)
         return TickInput(t, self.mocap.latest(), self.base.wheel_speeds(), self.sensor.read(), messages)
 
     @property

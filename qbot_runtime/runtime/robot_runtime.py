@@ -36,6 +36,7 @@ tick's inputs and outputs; ``qbot replay`` runs the same class on a log's inputs
 from __future__ import annotations
 
 import collections
+import functools
 import gc
 import math
 import os
@@ -56,8 +57,11 @@ from qbot_runtime.runtime.loop import FixedRateLoop, StageTimer, pin_cpus, statu
 from qbot_runtime.comm.mavlink_codec import MavlinkCodec, load_key
 from qbot_runtime.algorithm.pf_kernels import warm_up
 from qbot_runtime.runtime.node import RobotNode
+from qbot_runtime.runtime.station_link import MODE_CODES, StationLink, cause_code
 from qbot_runtime.runtime.reopen import wrap
 from qbot_runtime.algorithm.robot import RobotCore, TickInput, TickOutput
+from qbot_runtime.algorithm.event_trigger import communication_frequency
+from qbot_runtime.comm.station_messages import Phase, RobotInfo, RobotStatus
 from qbot_runtime.config.robot_file import RobotConfig
 from qbot_runtime.logs.channels import RobotLogger, metadata
 from qbot_runtime.algorithm.signal_model import SignalModel
@@ -78,11 +82,14 @@ class Supervisor:
         self.last_reading_t: float | None = None
         self.last_t: float | None = None  #: the previous tick's time: a long gap is a stall
 
-    def decide(self, inp: TickInput, out: TickOutput, restart: bool = False, devices: dict | None = None):
+    def decide(self, inp: TickInput, out: TickOutput, restart: bool = False, devices: dict | None = None,
+               station=None):
         """Returns (decision, command): command None means stop the base.
 
         ``devices`` is what the runtime knows of its devices beyond the tick's inputs:
         ``{"lost": [kinds], "base_age": s or None, "log_ok": bool}`` (None: all well).
+        ``station`` is the tick's :class:`~qbot_runtime.runtime.station_link.StationInputs` of a
+        station-run robot (None: no station); before the start the command is always None.
         """
         t = inp.t
         if inp.pose is not None:
@@ -103,8 +110,13 @@ class Supervisor:
                           position=out.hand if out.has_state else None, arena=self.arena,
                           finite=finite, restart_requested=restart,
                           base_feedback_age=dev.get("base_age"), lost=frozenset(dev.get("lost", ())),
-                          log_ok=dev.get("log_ok", True), tick_gap=gap, stalled=bool(dev.get("stall", False)))
+                          log_ok=dev.get("log_ok", True), tick_gap=gap, stalled=bool(dev.get("stall", False)),
+                          station_stop=station is not None and station.stop,
+                          station_hold=station is not None and station.hold,
+                          station_lost=station is not None and station.lost)
         dec = self.failsafe.step(obs)
+        if station is not None and not station.running:
+            return dec, None  # waiting for the station's start: the wheels stay at zero
         if dec.mode is Mode.RUN and out.has_state:
             tau = out.tau
         elif dec.mode is Mode.HOLD and out.has_state:
@@ -204,6 +216,8 @@ class RobotRuntime:
         key = load_key(rc.resolve(sec.key_file)) if sec.key_file else None
         if key is None and not sec.allow_unsigned:
             raise ConfigError("no security.key_file and allow_unsigned is false", source=str(rc.path), key="security")
+        if rc.file.station is not None and rc.file.station.key_file:
+            load_key(rc.resolve(rc.file.station.key_file))  # a missing station key fails before any device opens
         self.seed_seq = np.random.SeedSequence(self.seed)
         fs = sc.failsafe
         try:
@@ -260,8 +274,23 @@ class RobotRuntime:
         rc, sc, sec = self.rc, self.sc, self.rc.file.security
         # freshness: synchronised clocks within security.max_age, no stream older than this
         # robot's start, only the team's ids (see qbot_runtime.comm.mavlink_codec)
+        st = rc.file.station
+        station_keys = None
+        if st is not None:
+            station_key = load_key(rc.resolve(st.key_file)) if st.key_file else key
+            station_keys = {st.system_id: station_key} if station_key is not None else None
         self.codec = MavlinkCodec(self.id, key=key, link_id=sec.link_id, allow_unsigned=sec.allow_unsigned,
-                                  max_age_s=sec.max_age, team=[r.id for r in sc.robots])
+                                  max_age_s=sec.max_age, team=[r.id for r in sc.robots],
+                                  station_id=None if st is None else st.system_id, sender_keys=station_keys)
+        self.link = None if st is None else StationLink(self.id, st.system_id, sc.failsafe.station_timeout)
+        self._status_period = None if st is None else 1.0 / st.status_rate
+        self._info_every = None if st is None else st.info_every
+        self._next_status = -math.inf
+        self._statuses = 0
+        self._start_wall = time.time()
+        self._last_body = None  # the newest estimated body state (for the status)
+        self._moved_logged = False
+        self._trial_duration = None
         self.core = RobotCore(sc, self.id, np.random.default_rng(self.seed_seq))
         self.timer = StageTimer(("sensing", "estimation", "trigger", "control", "io"))
         self.core.timer = self.timer
@@ -380,18 +409,37 @@ class RobotRuntime:
         self._plausible(inp)
         inp.may_broadcast = self.mode is Mode.RUN
         timer.mark("sensing")
-        out = self.core.step(inp)
+        link = self.link
+        si = None
+        if link is not None:
+            link.receive(self.node.other_rx, t)
+            si = link.before_decide(t)
+        if si is None or si.running:
+            out = self.core.step(inp)
+            if out.has_state:
+                self._last_body = self.core.state
+        else:  # waiting for the station: the pose is judged, nothing else runs
+            body = self.core.estimator.step(t, inp.pose, inp.wheels)
+            if body is not None:
+                self._last_body = body
+            out = TickOutput(t, (0.0, 0.0), None, has_state=False)
         restart = self.restart.is_set()
         if restart:
             self.restart.clear()
         devices = self._device_state(t)
         self._drain_events()  # a device lost while sensing is logged before the transition it causes
         self._check_conflicts(t)
-        dec, command = self.supervisor.decide(inp, out, restart, devices)
+        dec, command = self.supervisor.decide(inp, out, restart or (si is not None and si.restart), devices, si)
         if dec.transition is not None and dec.transition.to_mode is Mode.RUN and dec.transition.from_mode is Mode.STOP:
             self.devices["base"].rearm()  # the operator's restart releases a guard's latch too
         # the step fired only if the last mode was RUN; a lost radio takes no packet
         tx = self.node.act(out, command, hold=dec.mode is Mode.HOLD, t=t)
+        if link is not None:
+            link.after_decide(t, dec.mode.name, dec.cause, dec.active)
+            self._station_io(t, out, dec, command)
+            if (self._trial_duration is not None and link.started_t is not None
+                    and t - link.started_t >= self._trial_duration - 0.5 * self.sc.sim.dt):
+                self.stop_event.set()
         if self.logger is not None:
             self.logger.tick(k, inp, out, dec, command, restart, self.node.last_rx, tx, devices)
         timer.mark("io")
@@ -401,6 +449,68 @@ class RobotRuntime:
         if k % 500 == 0 and (self.status or (self.log is not None and k % 1000 == 0)):
             self._report(t, out)
         return None
+
+    # -- the station -----------------------------------------------------------------------
+    def _send(self, msg) -> None:
+        try:
+            self.devices["radio"].send(self.codec.encode(msg))
+        except QbotError:  # a full queue or a lost radio: the station resends, the status comes again
+            self.node.unsent += 1
+
+    def _station_io(self, t: float, out: TickOutput, dec, command) -> None:
+        """Acks at once, the status at station.status_rate, the link's events into the log."""
+        link = self.link
+        for ack in link.take_acks():
+            self._send(ack)
+        if link.phase is Phase.RUNNING and command is not None and not self._moved_logged:
+            self._moved_logged = True  # the first tick whose torques reach the base: the start skew
+            link.note(t, "moving", utc=time.time(), start_time=link.start_at)
+        for ev in link.take_events():
+            if ev["event"] in ("command", "phase", "station_lost"):
+                self._warn(_station_text(ev))
+            if self.log is not None:
+                self.log.write("/station", ev["t"], ev)
+        if t >= self._next_status:
+            self._next_status = t + self._status_period
+            self._send(self._status(t, out, dec))
+            self._statuses += 1
+            if self._statuses % self._info_every == 1 or self._info_every == 1:
+                self._send(RobotInfo(self.id, int(time.time() - self._start_wall), _version(),
+                                     self.log_path.name if self.log_path else ""))
+
+    def _status(self, t: float, out: TickOutput, dec) -> RobotStatus:
+        body = self._last_body
+        pose = (body.x, body.y, body.theta) if body is not None else (math.nan,) * 3
+        tr = self.core.trigger
+        loop = getattr(self, "loop", None)
+        overruns = loop.stats().overruns if loop is not None else 0
+        flags = (RobotStatus.FLAG_LOG_FAILED if self.log_error else 0) | \
+                (RobotStatus.FLAG_CONFLICT if self.node.conflict_flags() else 0) | \
+                (RobotStatus.FLAG_DEVICE_LOST if any(self.devices[k].lost for k in KINDS) else 0)
+        return RobotStatus(self.id, t, pose, out.fused if out.has_state else (math.nan, math.nan), tr.events,
+                           overruns, communication_frequency(tr.events, tr.samples), self._battery_mv(),
+                           MODE_CODES[dec.mode.name], int(self.link.phase), cause_code(dec.cause), flags,
+                           out.neighbours)
+
+    def _say_ended(self) -> None:
+        """A station-run robot's last status: phase ``ended`` (the station expects no more acks)."""
+        if getattr(self, "link", None) is None or "radio" not in self.devices or not hasattr(self, "core"):
+            return
+        body = self._last_body
+        pose = (body.x, body.y, body.theta) if body is not None else (math.nan,) * 3
+        tr = self.core.trigger
+        self._send(RobotStatus(self.id, self.clock.now(), pose, (math.nan, math.nan), tr.events, 0,
+                               communication_frequency(tr.events, tr.samples), 0, MODE_CODES["STOP"],
+                               int(Phase.ENDED), 0))
+        time.sleep(0.05)  # the radio's writer sends it before the port closes
+
+    def _battery_mv(self) -> int:
+        try:
+            info = self.devices["base"].info()
+        except Exception:  # noqa: BLE001 - a base that cannot say: unknown
+            return 0
+        volts = info.get("battery_v", info.get("voltage_v"))
+        return int(round(volts * 1000.0)) if isinstance(volts, (int, float)) and math.isfinite(volts) else 0
 
     def _warn(self, text: str) -> None:
         if self.status:
@@ -426,7 +536,10 @@ class RobotRuntime:
             self.log.write("/timing", t, {"t": t, "stages": snap, "achieved_rate": st.achieved_rate,
                                           "overruns": st.overruns, "skipped": st.skipped})
         if self.status:
-            line = status_line(self.mode.name, st.achieved_rate, st.overruns, snap, out.neighbours,
+            mode = self.mode.name
+            if self.link is not None and self.link.phase is not Phase.RUNNING:
+                mode = self.link.phase.name
+            line = status_line(mode, st.achieved_rate, st.overruns, snap, out.neighbours,
                                out.fused if out.has_state else None, cause=self.cause)
             flags = self._flags()
             if flags:
@@ -444,6 +557,8 @@ class RobotRuntime:
                 print(f"qbot run: warning: {why}", file=self.out)
         self.mode = Mode.RUN
         self.loop = FixedRateLoop(1.0 / self.sc.sim.dt, self.clock, self.tick)
+        if self.link is not None:  # a station-run robot's duration counts from the station's start
+            self._trial_duration, duration = duration, None
         restore_gc = quiet_gc()
         # the collection held the GIL for tens of ms, so the drivers' reader threads hold
         # samples from before it: let them read what came since, or the first tick sees a
@@ -468,6 +583,7 @@ class RobotRuntime:
                 base.stop()
             except QbotError:
                 pass
+        self._say_ended()
         wd = getattr(self, "watchdog", None)
         if wd is not None:
             wd.close()
@@ -584,3 +700,22 @@ def run_robot(rc: RobotConfig, *, log_path=None, duration=None, realtime=False, 
             "overruns": st.overruns if st else 0, "summary": getattr(rt, "summary", None),
             "log": str(log_path) if log_path else None, "when": time.strftime("%Y-%m-%d %H:%M:%S"),
             "faults": rt.fault_summary()}
+
+
+@functools.lru_cache(maxsize=1)
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("qbot-runtime")
+    except PackageNotFoundError:
+        return "unknown"
+
+
+def _station_text(ev: dict) -> str:
+    if ev["event"] == "command":
+        why = f" ({ev['cause']})" if ev.get("cause") and ev["result"] != "done" else ""
+        return f"station: {ev['command']} #{ev['seq']}: {ev['result']}{why}"
+    if ev["event"] == "phase":
+        return f"station: {ev['from']} -> {ev['to']} ({ev['cause']})"
+    return f"station: {ev.get('detail', ev['event'])}"

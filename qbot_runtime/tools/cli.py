@@ -114,6 +114,9 @@ def _parser() -> argparse.ArgumentParser:
     e.add_argument("--seed", type=int, default=0, help="seed of the emulated world's draws (default 0)")
     e.add_argument("--duration", type=_seconds, default=None, metavar="S", help="stop after S seconds (default: until interrupted)")
     e.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE", help=SET_HELP)
+    e.add_argument("--station", action="store_true",
+                   help="also a station's XBee module, station.key and station.yaml; the robot files wait for the station "
+                        "(default: no station)")
 
     r = sub.add_parser("run", help="run one robot: its devices, the 1 kHz loop, failsafes, the trial log")
     r.add_argument("config", help="the robot file (robot<ID>.yaml)")
@@ -122,7 +125,8 @@ def _parser() -> argparse.ArgumentParser:
                    help=f"MCAP log file (default: {OUT}/logs/robot<ID>-<date>-<time>.mcap)")
     r.add_argument("--no-log", action="store_true", help="run without a log")
     r.add_argument("--overwrite", action="store_true", help="replace an existing file at --log (refused otherwise)")
-    r.add_argument("--duration", type=_seconds, default=None, metavar="S", help="stop after S seconds (default: until Ctrl-C)")
+    r.add_argument("--duration", type=_seconds, default=None, metavar="S",
+                   help="stop after S seconds; a station-run robot: S seconds after the station's start (default: until Ctrl-C)")
     r.add_argument("--realtime", action="store_true", help="ask for SCHED_FIFO (warns when not permitted)")
     r.add_argument("--cpus", default=None, metavar="LIST", help="pin the loop to these CPUs, e.g. 1 or 0,1 (default: not pinned)")
     r.add_argument("--quiet", action="store_true", help="no live status line")
@@ -172,6 +176,33 @@ def _parser() -> argparse.ArgumentParser:
     sl.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE", help=SET_HELP)
     sl.add_argument("--json", type=Path, default=None, metavar="PATH", help="write the report as JSON (default: none)")
     sl.add_argument("--plot", type=Path, default=None, metavar="DIR", help="write the report's figures into DIR (default: none)")
+    sl.add_argument("--no-station", action="store_true",
+                    help="no station: every robot starts by itself (default: a station arms and starts the team)")
+    sl.add_argument("--estop-at", type=_seconds, default=None, metavar="S",
+                    help="the station sends an e-stop to all S seconds after the start (default: none)")
+    sl.add_argument("--web", type=int, default=None, metavar="PORT",
+                    help="the station serves its live view on 127.0.0.1:PORT (default: off)")
+
+    st = sub.add_parser("station", help="the team's station: heartbeat, arm / start / hold / e-stop, live table and view")
+    st.add_argument("config", help="the station file (station.yaml; `qbot emulate --station` writes one)")
+    st.add_argument("--start", action="store_true", help="run a trial unattended: arm, start, --duration, stop (default: interactive)")
+    st.add_argument("--duration", type=_seconds, default=None, metavar="S",
+                    help="with --start: trial length (default: the scenario's sim.duration); without: quit after S s (default: until q)")
+    st.add_argument("--estop-at", type=_seconds, default=None, metavar="S", help="with --start: e-stop all S s after the start (default: none)")
+    st.add_argument("--web", type=int, default=None, metavar="PORT",
+                    help="serve the live view (Foxglove WebSocket protocol) on 127.0.0.1:PORT; 0 = any free port (default: off)")
+    st.add_argument("--log", type=Path, default=None, metavar="PATH",
+                    help="the station's MCAP log (default: <log_dir>/station-<UTC time>.mcap)")
+
+    lv = sub.add_parser("live-view", help="connect to a station's live view as a Foxglove client and draw what it sends")
+    lv.add_argument("url", help="the live view, e.g. ws://127.0.0.1:8765")
+    lv.add_argument("--png", type=Path, required=True, metavar="PATH", help="the picture to write")
+    lv.add_argument("--seconds", type=_seconds, default=3.0, metavar="S", help="how long to listen (default 3)")
+
+    es = sub.add_parser("estop", help="emergency stop of the whole team, from any shell")
+    es.add_argument("config", help="the station file")
+    es.add_argument("--timeout", type=_seconds, default=None, metavar="S",
+                    help="give up waiting for acks after S s (default: the station file's command_timeout)")
 
     b = sub.add_parser("bench", help="benchmarks: particle filter, robot step, SIL speed, memory")
     b.add_argument("--json", type=Path, default=None, metavar="PATH", help="write the results as JSON (default: none)")
@@ -311,13 +342,19 @@ def cmd_check_gains(args) -> int:
 
 
 def cmd_config_keys(_args) -> int:
+    from qbot_runtime.config.robot_file import RobotFile
     from qbot_runtime.config.schema import describe
+    from qbot_runtime.config.station_file import StationFile
 
-    for name, tp, default, doc in describe(Scenario):
-        if tp == "section":
-            print(f"\n[{name}] {doc}")
-        else:
-            print(f"  {name} = {default}  ({tp})  {doc}")
+    for title, cls in (("the scenario", Scenario), ("a robot file (qbot run)", RobotFile),
+                       ("the station file (qbot station)", StationFile)):
+        print(f"# keys of {title}")
+        for name, tp, default, doc in describe(cls):
+            if tp == "section":
+                print(f"\n[{name}] {doc}")
+            else:
+                print(f"  {name} = {default}  ({tp})  {doc}")
+        print()
     return 0
 
 
@@ -333,7 +370,7 @@ def cmd_emulate(args) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     emu = resolve("sim.emulation")(args.config, args.out, seed=args.seed, base=args.base,
-                                   natnet_version=(major, minor), overrides=args.overrides)
+                                   natnet_version=(major, minor), overrides=args.overrides, station=args.station)
     try:
         emu.start()
     except OSError as exc:
@@ -342,6 +379,8 @@ def cmd_emulate(args) -> int:
         for rid, path in emu.robot_files.items():
             print(f"robot {rid}: {path}")
         print(f"natnet server on 127.0.0.1:{emu.natnet.command_port} (NatNet {args.natnet_version})")
+        if emu.station_file is not None:
+            print(f"station: {emu.station_file}")
         print("ready", flush=True)
         stop.wait(args.duration)
     finally:
@@ -492,10 +531,12 @@ def cmd_report(args) -> int:
 
 def cmd_sil(args) -> int:
     from qbot_runtime.tools.report import report
-    from qbot_runtime.tools.sil import crash_report, run_sil
+    from qbot_runtime.tools.sil import crash_report, run_sil, station_metrics
 
     sc = load_scenario(args.config, args.overrides)  # one clean error before anything starts
     check_memory(sc, 1, len(sc.robots), source=args.config)  # one qbot run process per robot
+    if args.no_station and (args.estop_at is not None or args.web is not None):
+        raise ConfigError("--estop-at and --web need the station (drop --no-station)")
     out = args.out or OUT / f"sil-{time.strftime('%Y%m%d-%H%M%S')}"
     if any((out / "trial").glob("robot*.mcap")):
         raise ConfigError("holds the logs of an earlier rehearsal: give another --out", source=str(out / "trial"))
@@ -512,16 +553,75 @@ def cmd_sil(args) -> int:
         print(("\r" + line.ljust(100)) if tty else line, end="" if tty else "\n", file=sys.stderr, flush=True)
 
     robots, trial = run_sil(args.config, out, args.duration, base=args.base, overrides=args.overrides,
-                            seed=args.seed, progress=progress)
+                            seed=args.seed, progress=progress, station=not args.no_station, estop_at=args.estop_at,
+                            web=args.web)
     if tty:
         print(file=sys.stderr)
     crashed = [r for r in robots if r.returncode != 0]
     for r in crashed:
         print("sil: " + crash_report(r), file=sys.stderr)
-    if all(not r.log.exists() for r in robots):
+    if all(not r.log.exists() for r in robots if r.robot):
         raise ConfigError("no robot wrote a log", source=str(trial))
     report(trial, json_path=args.json, plot_dir=args.plot)
+    metrics = station_metrics(trial)
+    if metrics is not None:
+        print(format_station_metrics(metrics))
+        if args.json is not None:
+            doc = json.loads(args.json.read_text())
+            doc["station"] = metrics
+            for k in ("start_skew_ms", "estop_latency_ms", "estop_latency_max_ms"):
+                if k in metrics:
+                    doc[k] = metrics[k]
+            args.json.write_text(json.dumps(doc, indent=2))
     return 1 if crashed else 0
+
+
+def format_station_metrics(m: dict) -> str:
+    lines = []
+    if "start_skew_ms" in m:
+        late = ", ".join(f"robot {r} {v:+.1f} ms" for r, v in m.get("start_late_ms", {}).items())
+        lines.append(f"station: start skew {m['start_skew_ms']:.1f} ms over robots {m['robots_started']} "
+                     f"(first moving tick after the start time: {late})")
+    else:
+        lines.append("station: no robot started")
+    if "estop_latency_ms" in m:
+        per = ", ".join(f"robot {r} {v:.1f} ms" for r, v in m["estop_latency_ms"].items()) or "none"
+        mx = m.get("estop_latency_max_ms")
+        lines.append(f"station: e-stop latency {per}" + (f"; max {mx:.1f} ms" if mx is not None else "")
+                     + ("" if m.get("estop_reached") else " -- NOT every robot stopped for it"))
+    return "\n".join(lines)
+
+
+def cmd_station(args) -> int:
+    from qbot_runtime.config.station_file import load_station_config
+    from qbot_runtime.tools.station_app import cmd_station as run
+
+    cfg = load_station_config(args.config)
+    if (args.estop_at is not None) and not args.start:
+        raise ConfigError("--estop-at needs --start (an unattended trial)")
+    return run(cfg, start=args.start, duration=args.duration, estop_at=args.estop_at, web=args.web, log_path=args.log)
+
+
+def cmd_live_view(args) -> int:
+    from qbot_runtime.tools.live_view import collect, draw
+
+    try:
+        got = collect(args.url, args.seconds)
+    except (OSError, TimeoutError) as exc:
+        raise ConfigError(f"cannot connect: {exc}", source=args.url) from None
+    if not any(t.endswith("/scene") for t in got):
+        raise ConfigError(f"heard no robot in {args.seconds:g} s (channels: {', '.join(sorted(got)) or 'none'})",
+                          source=args.url)
+    draw(got, args.png)
+    print(f"wrote {args.png}: {sum(map(len, got.values()))} messages on {len(got)} channels")
+    return 0
+
+
+def cmd_estop(args) -> int:
+    from qbot_runtime.config.station_file import load_station_config
+    from qbot_runtime.tools.station_app import cmd_estop as run
+
+    return run(load_station_config(args.config), timeout=args.timeout)
 
 
 def cmd_bench(args) -> int:
@@ -561,7 +661,8 @@ def main(argv: list[str] | None = None) -> int:
     handler = {"sim": cmd_sim, "check-gains": cmd_check_gains, "config-keys": cmd_config_keys,
                "emulate": cmd_emulate, "preflight": cmd_preflight, "bench": cmd_bench,
                "sweep": cmd_sweep, "run": cmd_run, "log": cmd_log, "replay": cmd_replay,
-               "report": cmd_report, "sil": cmd_sil}[args.command]
+               "report": cmd_report, "sil": cmd_sil, "station": cmd_station, "estop": cmd_estop,
+               "live-view": cmd_live_view}[args.command]
     try:
         return handler(args)
     except BrokenPipeError:  # `qbot config-keys | head`: the reader left; say nothing more
@@ -573,7 +674,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     except QbotError as exc:
         print(f"qbot: error: {exc}", file=sys.stderr)
-        return 2
+        return getattr(exc, "exit_code", 2)
     except KeyboardInterrupt:
         print("qbot: interrupted", file=sys.stderr)
         return 130

@@ -65,10 +65,11 @@ class ListenReport:
     heard: list[HeardSender]
     dropped: dict  #: drop reason -> frames (bad signature, unknown ids, malformed, replayed...)
     problems: list[str]
+    station_id: int | None = None  #: the station's system id, for a station-run robot
 
     def as_dict(self) -> dict:
         return {"seconds": round(self.seconds, 3), "heard": [asdict(h) for h in self.heard],
-                "dropped": dict(self.dropped), "problems": list(self.problems)}
+                "dropped": dict(self.dropped), "problems": list(self.problems), "station_id": self.station_id}
 
 
 def listen(radio, codec, seconds: float, *, until: threading.Event | None = None, wall=time.time) -> ListenReport:
@@ -111,7 +112,8 @@ def listen(radio, codec, seconds: float, *, until: threading.Event | None = None
             break
         time.sleep(0.005)
     senders = sorted(heard.values(), key=lambda h: (h.robot_id, h.source))
-    return ListenReport(time.monotonic() - t0, senders, dropped, _problems(senders, codec))
+    return ListenReport(time.monotonic() - t0, senders, dropped, _problems(senders, codec),
+                        getattr(codec, "station_id", None))
 
 
 def _problems(senders: list[HeardSender], codec) -> list[str]:
@@ -150,11 +152,20 @@ def _listener(rc: RobotConfig, dev, listen_s: float, done: threading.Event):
         except QbotError:
             key = None  # the key check below fails; listen without verifying
     result: list = []
+    st = rc.file.station  # a station-run robot hears the station too (its heartbeat, with its clock)
+    station_keys = None
+    if st is not None:
+        try:
+            station_key = load_key(rc.resolve(st.key_file)) if st.key_file else key
+        except QbotError:
+            station_key = None
+        station_keys = {st.system_id: station_key} if station_key is not None else None
 
     def run():
         try:
             codec = MavlinkCodec(rc.robot_id, key=key, link_id=sec.link_id, allow_unsigned=sec.allow_unsigned,
-                                 max_age_s=sec.max_age, team=[r.id for r in rc.scenario.robots])
+                                 max_age_s=sec.max_age, team=[r.id for r in rc.scenario.robots],
+                                 station_id=None if st is None else st.system_id, sender_keys=station_keys)
             result.append(listen(dev, codec, listen_s, until=done))
         except QbotError as exc:
             result.append(exc)
@@ -299,7 +310,8 @@ def _listen_lines(doc: dict) -> list[str]:
         for h in heard:
             off = h.get("clock_offset_ms")
             clock = f", clock {off[0]:+.1f}..{off[1]:+.1f} ms" if off else ""
-            lines.append(f"  robot {h['robot_id']} from {h['source'] or '?'}: {h['frames']} frames, "
+            who = f"the station ({h['robot_id']})" if h["robot_id"] == doc.get("station_id") else f"robot {h['robot_id']}"
+            lines.append(f"  {who} from {h['source'] or '?'}: {h['frames']} frames, "
                          f"{h['accepted']} accepted{clock}")
     dropped = doc.get("dropped") or {}
     if dropped:

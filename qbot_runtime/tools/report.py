@@ -32,6 +32,8 @@ def read_robot_log(path: Path) -> dict:
     lf = open_log(path)
     if is_merged(lf):
         return None  # a team log of qbot log merge: its robots' own logs are beside it
+    if "station" in lf.metadata:
+        return None  # the station's log (qbot station): what it sent and heard, no robot's run
     sc, rid, _seq = load_from_log(lf)
     src = np.asarray(sc.source, float)
     summary = None

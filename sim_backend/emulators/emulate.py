@@ -30,6 +30,7 @@ printing a fixed value), a base emulator's ``muted`` flag (Kobuki: no feedback; 
 
 from __future__ import annotations
 
+import math
 import os
 import shutil
 from pathlib import Path
@@ -37,7 +38,8 @@ from pathlib import Path
 import numpy as np
 
 from qbot_runtime.config.scenario import load_scenario
-from qbot_runtime.config.robot_file import DevicesSection, RobotFile, SecuritySection, dump_robot_file
+from qbot_runtime.config.robot_file import DevicesSection, RobotFile, SecuritySection, StationSection, dump_robot_file
+from qbot_runtime.config.station_file import StationFile, dump_station_file
 
 from sim_backend.emulators.create_emulator import CreateEmulator
 from sim_backend.emulators.kobuki_emulator import KobukiEmulator
@@ -57,13 +59,13 @@ class Emulation:
                  base: str = "kobuki", natnet_version: tuple[int, int] = (4, 1),
                  mocap_rate: float | None = None, sensor_rate: float = 100.0,
                  physics_rate: float = 500.0, overrides: list[str] | tuple[str, ...] = (),
-                 wheel_delay: float = 0.0, wheel_accel: float | None = None):
+                 wheel_delay: float = 0.0, wheel_accel: float | None = None, station: bool = False):
         if base not in BASES:
             raise ValueError(f"base must be one of {BASES}, got {base!r}")
         self.scenario_path = Path(scenario_path)
         self.overrides = list(overrides)
         self.sc = load_scenario(self.scenario_path, self.overrides)
-        self.out = Path(out_dir)
+        self.out = Path(out_dir).absolute()  # device URLs need absolute paths (xbee://sil/... would name a host)
         self.seed = seed
         self.base_kind = base
         self.natnet_version = natnet_version
@@ -83,6 +85,11 @@ class Emulation:
         self.bases: dict = {}
         self.sensors: dict[int, SignalModuleEmulator] = {}
         self.natnet: NatNetServer | None = None
+        #: with ``station``: the station's XBee module (``OUT/dev/station-radio``, in reach of every
+        #: robot), ``station.key``, ``station.yaml``, and a station section in every robot file
+        self.station = bool(station)
+        self.station_radio: XBeeModuleEmulator | None = None
+        self.station_file: Path | None = None
         self._tables = {"radio": self.xbees, "base": self.bases, "sensor": self.sensors}
 
     def start(self) -> "Emulation":
@@ -100,6 +107,8 @@ class Emulation:
             for rid in ids:
                 for kind in SERIAL_KINDS:
                     self.replug(kind, rid)
+            if self.station:
+                self._station_radio()
             self._write_files()
         except BaseException:
             self.close()
@@ -150,15 +159,20 @@ class Emulation:
             self.unplug(kind, rid)
         dev = self._start(self._make(kind, rid))
         self._tables[kind][rid] = dev
-        link = self.device_path(kind, rid)
-        tmp = link.with_name(link.name + ".new")
-        try:
-            tmp.unlink()
-        except FileNotFoundError:
-            pass
-        os.symlink(dev.port, tmp)
-        os.replace(tmp, link)
+        _stable_name(self.device_path(kind, rid), dev.port)
         return dev
+
+    STATION_ADDRESS = 0x0013A200400000FA
+
+    def _station_radio(self) -> None:
+        """The station's module: at the arena's centre, heard everywhere in the arena."""
+        a = self.sc.arena
+        centre = ((a.x_min + a.x_max) / 2.0, (a.y_min + a.y_max) / 2.0)
+        reach = 2.0 * math.hypot(a.x_max - a.x_min, a.y_max - a.y_min)
+        dev = self._start(XBeeModuleEmulator(self.air, (lambda: centre), address64=self.STATION_ADDRESS, baud=115200,
+                                             api_mode=2, node_id="station", range_m=reach))
+        self.station_radio = dev
+        _stable_name(self.out / "dev" / "station-radio", dev.port)
 
     def _bodies(self):
         out = []
@@ -183,6 +197,18 @@ class Emulation:
         fd = os.open(key_path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)  # never readable by others
         with os.fdopen(fd, "wb") as fh:
             fh.write(os.urandom(32))
+        station = None
+        if self.station:
+            fd = os.open(self.out / "station.key", os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+            with os.fdopen(fd, "wb") as fh:
+                fh.write(os.urandom(32))  # a key apart: a robot's team key cannot command the team
+            station = StationSection(key_file="station.key")
+            sf = StationFile(scenario="scenario.yaml", radio=f"xbee://{self.out / 'dev' / 'station-radio'}?baud=115200&mode=api2",
+                             overrides=self.overrides, key_file="station.key", team_key_file="team.key",
+                             log_dir="station-logs")
+            self.station_file = self.out / "station.yaml"
+            self.station_file.write_text("# written by `qbot emulate --station`: the station's radio is an emulator\n"
+                                         + dump_station_file(sf))
         base_scheme = "kobuki" if self.base_kind == "kobuki" else "create"
         for r in self.sc.robots:
             devices = DevicesSection(
@@ -193,7 +219,7 @@ class Emulation:
                 base=f"{base_scheme}://{self.device_path('base', r.id)}",
             )
             rf = RobotFile(robot_id=r.id, scenario="scenario.yaml", devices=devices,
-                           overrides=self.overrides, security=SecuritySection(key_file="team.key"))
+                           overrides=self.overrides, security=SecuritySection(key_file="team.key"), station=station)
             path = self.out / f"robot{r.id}.yaml"
             path.write_text("# written by `qbot emulate`: devices point at the emulators\n" + dump_robot_file(rf))
             self.robot_files[r.id] = path
@@ -212,3 +238,14 @@ class Emulation:
 
     def __exit__(self, *exc):
         self.close()
+
+
+def _stable_name(link: Path, target: str) -> None:
+    """Point ``link`` at ``target`` in one step (a new symbolic link renamed over the old)."""
+    tmp = link.with_name(link.name + ".new")
+    try:
+        tmp.unlink()
+    except FileNotFoundError:
+        pass
+    os.symlink(target, tmp)
+    os.replace(tmp, link)

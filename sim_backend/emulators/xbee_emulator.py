@@ -227,7 +227,7 @@ class XBeeAir:
                 continue
             mx, my = m.position()
             d = math.hypot(mx - sx, my - sy)
-            if d >= self.range_m:
+            if d >= max(self.range_m, sender.range_m or 0.0, m.range_m or 0.0):
                 continue
             if self.loss > 0.0 and self.rng.random() < self.loss:
                 self.copies_lost += 1
@@ -297,7 +297,7 @@ class XBeeModuleEmulator:
                  baud: int = 115200, api_mode: int = 2, protocol: str = "zigbee", node_id: str = "qbot1", *,
                  address16: int | None = None, hardware_version: int = 0x2E41, firmware_version: int | None = None,
                  max_payload: int | None = None, response_delay: float = 0.001, pace_serial: bool = True,
-                 serial_buffer: int = 1024):
+                 serial_buffer: int = 1024, range_m: float | None = None):
         if protocol not in _PROTOCOLS:
             raise ValueError(f"protocol must be one of {_PROTOCOLS}, not {protocol!r}")
         if api_mode not in (1, 2):
@@ -306,6 +306,9 @@ class XBeeModuleEmulator:
         if speed is None:
             raise ValueError(f"baud rate {baud} has no termios speed")
         self.air, self.position, self.address64 = air, position, int(address64) & 0xFFFFFFFFFFFFFFFF
+        #: this module's reach when longer than the air's (a station's module with a better antenna:
+        #: a pair of modules hears each other within the longer of their ranges)
+        self.range_m = None if range_m is None else float(range_m)
         self.baud, self.protocol, self.node_id = int(baud), protocol, node_id
         self.response_delay = float(response_delay)
         self.pace_serial = bool(pace_serial)

@@ -1,0 +1,202 @@
+"""A station-run rehearsal end to end: real ``qbot run`` and ``qbot station`` processes over the
+XBee emulators at 115200 baud, the wheels watched on the emulated bodies."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import threading
+import time
+
+import pytest
+
+from qbot_runtime.logs.log_reader import open_log
+from qbot_runtime.tools.sil import run_sil, station_metrics
+
+from .conftest import CONFIG
+from .log_checks import check_log_schemas
+
+FAST = ["sim.dt=0.002", "particle_filter.particles=1000"]
+
+
+class WheelWatch:
+    """Samples every emulated body's wheel speeds (m/s) every 5 ms, with the wall-clock time,
+    from the moment the emulators run: what the wheels did, not what the logs say."""
+
+    def __init__(self):
+        self.samples: list[tuple[float, dict]] = []
+        self._stop = threading.Event()
+        self.emu = None
+
+    def __call__(self, emu):
+        self.emu = emu
+        threading.Thread(target=self._run, daemon=True).start()
+
+    def _run(self):
+        ids = [r.id for r in self.emu.sc.robots]
+        while not self._stop.wait(0.005):
+            self.samples.append((time.time(), {i: self.emu.world.wheel_speeds(i) for i in ids}))
+
+    def close(self):
+        self._stop.set()
+
+    def fastest(self, t0: float, t1: float) -> float:
+        """Largest wheel speed of any robot between the wall times t0 and t1."""
+        return max((abs(v) for t, s in self.samples if t0 <= t <= t1 for pair in s.values() for v in pair), default=0.0)
+
+    def assert_stopped_after(self, sent: float, within: float = 0.25) -> None:
+        """The e-stop on the bodies: every base emulator obeyed a zero set-point within ``within``
+        s of the station's first copy and no other after it, and every body then came to rest
+        as fast as its wheels decelerate (``wheel_accel_max``), and stayed there."""
+        world = self.emu.world
+        offset = time.time() - time.monotonic()  # the world stamps set-points on the monotonic clock
+        end = self.samples[-1][0]
+        for rid in world.bodies:
+            after = [(t + offset, left, right) for t, left, right in world.commands(rid) if t + offset >= sent]
+            assert after, f"robot {rid}: no set-point after the e-stop"
+            t_zero = next((t for t, left, right in after if left == 0.0 and right == 0.0), None)
+            assert t_zero is not None and t_zero - sent < within, (rid, None if t_zero is None else t_zero - sent)
+            assert all(left == 0.0 and right == 0.0 for t, left, right in after if t >= t_zero), rid
+            v = max((abs(x) for t, s in self.samples if t <= t_zero for x in s[rid]), default=0.0)
+            rest = t_zero + v / world.bodies[rid].wheel_accel_max + 0.05  # braking, and a physics step or two
+            moving = [t for t, s in self.samples if t >= rest and any(abs(x) > 0.0 for x in s[rid])]
+            assert not moving, f"robot {rid}: wheels turning {moving[0] - sent:.3f} s after the e-stop"
+            assert end > rest + 0.3, "watched too briefly after the e-stop"
+
+
+def _station_result(trial):
+    lines = [x for x in (trial / "station.out").read_text().splitlines() if x.startswith("{")]
+    return json.loads(lines[-1])["station"]
+
+
+@pytest.fixture(scope="module")
+def estop_trial(tmp_path_factory):
+    watch = WheelWatch()
+    out = tmp_path_factory.mktemp("station-sil")
+    try:
+        procs, trial = run_sil(CONFIG / "paper_experiment.yaml", out, 4.0, overrides=FAST, estop_at=2.5,
+                               emulation_hook=watch)
+    finally:
+        watch.close()
+    return procs, trial, watch
+
+
+def test_robots_wait_at_zero_until_the_start_then_move_and_the_estop_stops_every_wheel(estop_trial):
+    procs, trial, watch = estop_trial
+    assert [p.returncode for p in procs] == [0, 0, 0, 0], [p.out.read_text()[-2000:] for p in procs]
+    res = _station_result(trial)
+    t0 = res["start_time"]
+    m = station_metrics(trial)
+    assert m["robots_started"] == [1, 2, 3] and m["estop_reached"]
+    # armed and waiting: not a wheel turned before the commanded start (the emulators ran well before)
+    assert watch.samples[0][0] < t0 - 1.0
+    assert watch.fastest(0.0, t0 - 0.002) == 0.0
+    # the trial moved the team
+    assert watch.fastest(t0, t0 + 2.4) > 0.1
+    # the e-stop: from the station's first copy, every wheel of every body at zero within 0.3 s, and held
+    lf = open_log(trial / "station.mcap")
+    sent = next(t for _, t, msg in lf.messages("/station/command")
+                if msg["seq"] == res["estop_seq"] and msg["event"] == "sent")
+    assert t0 + 2.4 < sent < t0 + 2.7
+    watch.assert_stopped_after(sent)
+    # each robot logged the command, what it did and the STOP it caused
+    for rid in (1, 2, 3):
+        rf = open_log(trial / f"robot{rid}.mcap")
+        events = [msg for _, _, msg in rf.messages("/station")]
+        stop = [e for e in events if e["event"] == "command" and e["command"] == "stop" and e["seq"] == res["estop_seq"]]
+        assert len(stop) == 1 and stop[0]["result"] == "done"  # carried out once, whatever the resends
+        assert [e["to"] for e in events if e["event"] == "phase"] == ["armed", "starting", "running"]
+        stops = [msg for _, _, msg in rf.messages("/failsafe") if msg.get("to") == "STOP"]
+        assert stops and stops[0]["cause"] == "station_stop"
+
+
+def test_every_log_of_the_rehearsal_has_typed_channels(estop_trial):
+    _, trial, _ = estop_trial
+    counts = check_log_schemas(trial / "station.mcap")
+    assert {"/station/command", "/station/ack", "/station/heartbeat"} <= set(counts)
+    for rid in (1, 2, 3):
+        assert counts[f"/robot{rid}/status"] > 0 and counts[f"/robot{rid}/state"] > 0
+        assert check_log_schemas(trial / f"robot{rid}.mcap")["/station"] >= 5
+
+
+def test_merge_lays_the_station_log_beside_the_robots(estop_trial, tmp_path):
+    from qbot_runtime.logs.team import merge
+
+    _, trial, _ = estop_trial
+    res = merge(trial, tmp_path / "team.mcap")
+    assert sorted(res.robots) == [1, 2, 3]
+    counts = check_log_schemas(tmp_path / "team.mcap")
+    assert counts["/station/command"] > 0 and counts["/station/robot2/status"] > 0 and counts["/robot2/station"] > 0
+    assert "/robot1/state" in counts and "/station/robot1/state" in counts  # its own, and as the station heard it
+
+
+def test_the_estop_reaches_every_robot_when_a_fifth_of_the_packets_are_lost(tmp_path):
+    watch = WheelWatch()
+    try:
+        procs, trial = run_sil(CONFIG / "paper_experiment.yaml", tmp_path, 3.0, overrides=FAST + ["radio.loss=0.2"],
+                               estop_at=1.5, emulation_hook=watch, seed=5)
+    finally:
+        watch.close()
+    assert [p.returncode for p in procs] == [0, 0, 0, 0]
+    m = station_metrics(trial)
+    assert m["robots_started"] == [1, 2, 3] and m["estop_reached"], m
+    assert watch.emu.air.copies_lost > 0  # the air did lose packets
+    res = _station_result(trial)
+    sent = next(t for _, t, msg in open_log(trial / "station.mcap").messages("/station/command")
+                if msg["seq"] == res["estop_seq"] and msg["event"] == "sent")
+    watch.assert_stopped_after(sent)
+
+
+def test_qbot_estop_goes_through_the_running_station(tmp_path):
+    watch = WheelWatch()
+    answers = {}
+
+    def estop_later(procs):
+        def later():
+            station_out = procs[-1].out
+            deadline = time.monotonic() + 60
+            while time.monotonic() < deadline and "trial starts" not in station_out.read_text(errors="replace"):
+                time.sleep(0.1)
+            time.sleep(2.5)  # 1 s of start delay, then 1.5 s of trial
+            answers["t"] = time.time()
+            answers["run"] = subprocess.run([sys.executable, "-m", "qbot_runtime.tools.cli", "estop",
+                                             str(tmp_path / "devices" / "station.yaml")],
+                                            capture_output=True, text=True, timeout=30)
+        threading.Thread(target=later, daemon=True).start()
+
+    try:
+        procs, trial = run_sil(CONFIG / "paper_experiment.yaml", tmp_path, 4.0, overrides=FAST, on_start=estop_later,
+                               emulation_hook=watch)
+    finally:
+        watch.close()
+    run = answers["run"]
+    assert run.returncode == 0, run.stderr
+    reply = json.loads(run.stdout.strip().splitlines()[-1])
+    assert reply["via"] == "station" and reply["results"] == {"1": "done", "2": "done", "3": "done"}
+    sent = next(t for _, t, msg in open_log(trial / "station.mcap").messages("/station/command")
+                if msg["seq"] == reply["seq"] and msg["event"] == "sent")  # the station's first copy
+    assert answers["t"] < sent < answers["t"] + 10  # the tool's own start-up comes first
+    assert watch.fastest(sent - 0.5, sent) > 0.1  # moving before
+    watch.assert_stopped_after(sent)  # and stopped, from any shell
+
+
+def test_qbot_estop_without_a_station_speaks_over_the_radio_itself(tmp_path):
+    from sim_backend.emulators.emulate import Emulation
+
+    with Emulation(CONFIG / "paper_experiment.yaml", tmp_path / "devices", overrides=FAST, station=True) as emu:
+        procs = [subprocess.Popen([sys.executable, "-m", "qbot_runtime.tools.cli", "run", str(path), "--no-log",
+                                   "--quiet", "--duration", "30"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                                  text=True) for _, path in sorted(emu.robot_files.items())]
+        try:
+            run = subprocess.run([sys.executable, "-m", "qbot_runtime.tools.cli", "estop", str(emu.station_file),
+                                  "--timeout", "20"], capture_output=True, text=True, timeout=60)
+            assert run.returncode == 0, run.stdout + run.stderr
+            reply = json.loads(run.stdout.strip().splitlines()[-1])
+            assert reply["via"] == "radio" and reply["results"] == {"1": "done", "2": "done", "3": "done"}
+        finally:
+            for p in procs:
+                p.send_signal(__import__("signal").SIGINT)
+            outs = [p.communicate(timeout=30)[0] for p in procs]
+    for out in outs:  # each robot heard the stop while it waited, and carried it out once
+        assert out.count("station: stop #1: done") == 1, out
