@@ -75,7 +75,18 @@ def test_a_command_is_resent_until_every_addressed_robot_acknowledged_it(rig):
     assert "robot 2: refused" in st.notes[-1][1]
 
 
-def test_a_stop_goes_out_as_a_burst_and_a_silent_robot_is_named_after_the_timeout(rig):
+def test_a_silent_robot_is_named_after_the_timeout(rig):
+    st, radio, robots, clock, wall, rx = rig
+    p = st.hold()
+    radio.inbox += [_ack(robots, 1, p.cmd), _ack(robots, 2, p.cmd)]
+    for _ in range(int(st.command_timeout / 0.05) + 2):
+        clock.t += 0.05
+        st.step()
+    assert p.done and p.timed_out and p.missing == [3]
+    assert "no answer from robot 3" in st.notes[-1][1]
+
+
+def test_a_stop_goes_out_as_a_burst_and_a_silent_robot_is_named_while_it_is_resent(rig):
     st, radio, robots, clock, wall, rx = rig
     p = st.stop()
     assert [c.command for c in _commands_sent(radio, rx)] == [Command.STOP] * 3
@@ -83,8 +94,12 @@ def test_a_stop_goes_out_as_a_burst_and_a_silent_robot_is_named_after_the_timeou
     for _ in range(int(st.command_timeout / 0.05) + 2):
         clock.t += 0.05
         st.step()
-    assert p.done and p.timed_out and p.missing == [3]
-    assert "no answer from robot 3" in st.notes[-1][1]
+    assert not p.done and p.overdue and p.missing == [3]
+    assert "no answer yet from robot 3; still sending" in st.notes[-1][1]
+    radio.inbox.append(_ack(robots, 3, p.cmd))
+    clock.t += 0.05
+    st.step()
+    assert p.done and not p.timed_out
 
 
 def test_a_robot_whose_run_ended_is_not_waited_for(rig):
@@ -136,3 +151,78 @@ def test_the_table_and_the_keys(rig):
     assert on_key(st, "s") and st.commands[-1].cmd.command is Command.START
     assert st.commands[-1].cmd.start_time == pytest.approx(wall() + st.cfg.file.start_delay, abs=0.5)
     assert not on_key(st, "q")
+
+
+def test_a_stop_is_never_given_up_and_the_heartbeat_says_the_estop_holds(rig):
+    st, radio, robots, clock, wall, rx = rig
+    p = st.stop()
+    radio.sent.clear()
+    for _ in range(int(3 * st.command_timeout / 0.05)):
+        clock.t += 0.05
+        st.step()
+    sent = [rx.decode(f, "station") for f in radio.sent]
+    stops = [m for m in sent if isinstance(m, StationCommand)]
+    beats = [m for m in sent if type(m).__name__ == "StationHeartbeat"]
+    assert not p.done and p.overdue and len(stops) > 100  # still sending after three timeouts
+    assert all(b.state & 2 for b in beats) and "still sending" in " ".join(n for _, n in st.notes)
+    st.restart()
+    radio.sent.clear()
+    clock.t += 0.3
+    st.step()
+    assert not any(m.state & 2 for m in (rx.decode(f, "station") for f in radio.sent)
+                   if type(m).__name__ == "StationHeartbeat")
+
+
+def test_a_start_is_not_resent_after_its_time(rig):
+    st, radio, robots, clock, wall, rx = rig
+    p = st.start(delay=0.0)
+    clock.t += 0.1
+    st.step()
+    assert p.done and p.timed_out and p.copies == 1
+
+
+def test_a_failing_live_view_does_not_stop_the_station(rig):
+    st, radio, robots, clock, wall, rx = rig
+
+    def broken(kind, rid, msg):
+        raise RuntimeError("a view that fails")
+
+    st.on_message = broken
+    radio.inbox.append((robots[1].encode(RobotStatus(1, 1.0, (1.0, 1.0, 0.0), (1.0, 1.0), 1, 0, 1.0, 0, 0, 3, 0)),
+                        RadioMeta(0.0, "r1")))
+    st.step()
+    assert st.callback_errors == 1 and st.robots[1].status is not None
+    radio.sent.clear()
+    clock.t += 0.3
+    st.step()
+    assert radio.sent  # the heartbeat goes on
+
+
+def test_two_stations_never_share_a_session(rig):
+    st, radio, *_ = rig
+    other = Station(st.cfg, ListRadio(), log=None)
+    assert st.session != other.session
+
+
+def test_a_station_key_equal_to_the_team_key_is_refused_on_both_sides(station_files, tmp_path):  # noqa: F811
+    from qbot_runtime.config.robot_file import load_robot_config
+    from qbot_runtime.config.station_file import load_station_config
+    from qbot_runtime.runtime.robot_runtime import station_key_for
+    from qbot_runtime.tools.station import station_codec
+
+    cfg, team_key = station_files
+    folder = cfg.path.parent
+    (folder / "robot1.yaml").write_text(
+        "robot_id: 1\nscenario: scenario.yaml\ndevices: {radio: 'udp://127.0.0.1:1', mocap: 'natnet://127.0.0.1', "
+        "sensor: 'serial-sensor:///dev/null', base: 'kobuki:///dev/null'}\nsecurity: {key_file: team.key}\n"
+        "station: {key_file: team.key}\n")
+    rc = load_robot_config(folder / "robot1.yaml")
+    with pytest.raises(ConfigError, match="the station key is the team key"):
+        station_key_for(rc, team_key)
+    (folder / "station.yaml").write_text(cfg.path.read_text().replace("key_file: station.key", "key_file: team.key"))
+    with pytest.raises(ConfigError, match="the station key is the team key"):
+        station_codec(load_station_config(folder / "station.yaml"))
+    (folder / "robot2.yaml").write_text((folder / "robot1.yaml").read_text().replace("robot_id: 1", "robot_id: 2")
+                                        .replace("station: {key_file: team.key}", "station: {}"))
+    with pytest.raises(ConfigError, match="station.key_file"):  # no station key at all: a clear error
+        load_robot_config(folder / "robot2.yaml")

@@ -172,3 +172,52 @@ def test_failsafe_station_causes(action, mode):
     assert d.mode is Mode.STOP and d.cause is Cause.STATION_STOP
     assert fs2.step(Observation(0.2, **ok)).mode is Mode.STOP  # latched after the one tick
     assert fs2.step(Observation(0.3, restart_requested=True, **ok)).mode is Mode.RUN
+
+
+def test_a_refused_command_does_not_make_an_earlier_one_look_old():
+    link, _ = _running()
+    hold = cmd(5, Command.HOLD)
+    link.receive([cmd(6, Command.ARM)], 0.1)  # refused: running; its seq must not supersede the HOLD
+    link.before_decide(0.1)
+    link.after_decide(0.1, "RUN", None)
+    assert link.take_acks()[0].result == AckResult.REFUSED
+    _, acks = tick(link, 0.2, [hold])
+    assert acks[0].result == AckResult.DONE and link.hold
+
+
+def test_restart_heard_with_a_stop_in_one_tick_is_refused_not_claimed_done():
+    link, _ = _running()
+    si, acks = tick(link, 0.1, [cmd(5, Command.STOP), cmd(6, Command.RESTART)], mode="STOP", cause="station_stop")
+    assert si.stop and {a.command: AckResult(a.result) for a in acks} == {int(Command.STOP): AckResult.DONE,
+                                                                         int(Command.RESTART): AckResult.REFUSED}
+
+
+def test_a_start_heard_too_late_is_refused():
+    wall = Wall()
+    link = StationLink(1, SID, 1.0, wall, start_late_max=0.5)
+    tick(link, 0.0, [cmd(1, Command.ARM)])
+    _, acks = tick(link, 0.1, [cmd(2, Command.START, start=wall() - 0.8)])
+    assert acks[0].result == AckResult.REFUSED and cause_name(acks[0].cause) == "late" and link.phase is Phase.ARMED
+    _, acks = tick(link, 0.2, [cmd(3, Command.START, start=wall() - 0.2)])  # a little late: starts at once
+    assert acks[0].result == AckResult.DONE and tick(link, 0.3)[0].running
+
+
+def test_the_heartbeat_estop_bit_stops_a_robot_that_missed_every_stop():
+    link, _ = _running()
+    si, _ = tick(link, 0.1, [StationHeartbeat(SID, 0.1, SESSION, 3, 1 | 2)])
+    assert si.stop and [e["event"] for e in link.take_events()] == ["estop_heartbeat"]
+    si, _ = tick(link, 0.3, [StationHeartbeat(SID, 0.3, SESSION, 3, 1 | 2)], mode="STOP", cause="station_stop")
+    assert not si.stop  # once; the STOP latches in the failsafe
+    tick(link, 0.4, [cmd(4, Command.RESTART), StationHeartbeat(SID, 0.4, SESSION, 4, 1)])
+    si, _ = tick(link, 0.5, [StationHeartbeat(SID, 0.5, SESSION, 4, 1)])
+    assert not si.stop  # the station's RESTART cleared the bit
+
+
+def test_sessions_in_use_are_kept_over_the_least_recently_used():
+    link, _ = _running()
+    tick(link, 0.1, [cmd(9, Command.HOLD)])
+    for k in range(20):  # many e-stop tools' sessions
+        tick(link, 0.2 + k * 0.01, [cmd(1, Command.STOP, session=5000 + k)])
+        tick(link, 0.2 + k * 0.01 + 0.005, [cmd(10 + k, Command.RESTART)], mode="RUN")  # the station's session in use
+    _, acks = tick(link, 1.0, [cmd(9, Command.HOLD)])
+    assert acks[0].duplicate  # the live session's memory survived

@@ -168,3 +168,25 @@ def test_commands_out_of_order_the_older_frame_is_refused_and_its_resend_is_supe
     link.after_decide(0.1, "RUN", None)
     acks = link.take_acks()
     assert [a.result for a in acks] == [AckResult.DONE, AckResult.SUPERSEDED] and not link.hold
+
+
+def test_unsigned_station_commands_are_refused_even_where_unsigned_robots_are_allowed():
+    wall = Wall()
+    r1 = robot_codec(1, wall, allow_unsigned=True)
+    unsigned = MavlinkCodec(SID, key=None, clock=wall).encode(StationCommand(SID, 1, 1, Command.START))
+    with pytest.raises(Exception) as exc:
+        r1.decode(unsigned, "station")
+    assert type(exc.value).__name__ == "UnsignedPacket"
+    robot2 = MavlinkCodec(2, key=None, clock=wall)  # an unsigned robot state is still let through
+    assert r1.decode(robot2.encode(StateMessage(2, 0.0, (1.0, 1.0), (0.0, 0.0), (1.0, 1.0), 1)), "r2").sender == 2
+
+
+def test_the_estop_tool_from_another_radio_is_heard_while_the_station_speaks():
+    wall = Wall()
+    st, tool, r1 = station(wall), station(wall, component_id=2), robot_codec(1, wall)
+    r1.decode(st.encode(StationHeartbeat(SID, 1.0, 1)), "station-radio")
+    wall.t += 0.01
+    got = r1.decode(tool.encode(StationCommand(SID, 77, 1, Command.STOP)), "laptop-2")  # another source, same id
+    assert got.command is Command.STOP and r1.counters.conflict == 0
+    wall.t += 0.01
+    assert r1.decode(st.encode(StationHeartbeat(SID, 1.2, 1)), "station-radio").session == 1

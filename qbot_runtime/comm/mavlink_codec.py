@@ -49,8 +49,10 @@ computed for frames that are genuine or unsigned.
 
 1. framing, flags, length and message id -> :class:`MalformedPacket`; a system id outside
    ``team`` -> :class:`UnknownSender`;
-2. unsigned frame while a key is set (and ``allow_unsigned`` is false) -> :class:`UnsignedPacket`;
-   signature (SHA-256 with the key, constant-time compare) -> :class:`BadSignature`;
+2. unsigned frame while a key is set (and ``allow_unsigned`` is false), and any station message
+   without a signature and a key to check it (``allow_unsigned`` never covers commands) ->
+   :class:`UnsignedPacket`; signature (SHA-256 with the key, constant-time compare) ->
+   :class:`BadSignature`;
 3. CRC -> :class:`MalformedPacket`;
 4. the receiver's own system id -> :class:`OwnIdPacket` (and a conflict record);
 5. with ``max_age_s``: a timestamp more than ``max_age_s`` behind or ahead of the receiver's
@@ -59,7 +61,8 @@ computed for frames that are genuine or unsigned.
    link id); or a new stream that starts before this receiver did (:attr:`MavlinkCodec.start`)
    or more than ``new_stream_window_s`` behind the local timestamp -> :class:`ReplayedPacket`;
 7. a robot id that another link-layer source (``RadioMeta.source``) sent within the last
-   ``rebind_after_s`` -> :class:`ConflictingSender` (and a conflict record);
+   ``rebind_after_s`` -> :class:`ConflictingSender` (and a conflict record); not for the
+   station's id, whose key is its identity (``qbot estop`` speaks for it from another radio);
 8. non-finite numbers -> :class:`MalformedPacket`.
 
 Only a frame that passes all of them updates the stream's timestamp and the id's source.
@@ -676,6 +679,8 @@ class MavlinkCodec:
         end = _HEADER_LEN + plen
         timestamp = None
         key = self.sender_keys.get(sysid, self.key) if self.sender_keys else self.key
+        if from_station and (key is None or not signed):  # commands are never taken unsigned
+            raise self._drop(UnsignedPacket(f"station message from system {sysid} without a signature to check"))
         if key is not None:
             if not signed:
                 if not self.allow_unsigned:
@@ -712,7 +717,7 @@ class MavlinkCodec:
                     raise self._drop(ReplayedPacket(f"new stream {stream} starts before this receiver did"))
                 if timestamp + self.new_stream_window < self._local_timestamp():
                     raise self._drop(ReplayedPacket(f"new stream {stream} starts with an old timestamp"))
-        if source:
+        if source and not from_station:  # the station may speak from two radios (qbot estop): its key is its identity
             self._check_source(sysid, source)
 
         if other is not None:
@@ -731,7 +736,7 @@ class MavlinkCodec:
         if stream is not None:
             self._streams[stream] = timestamp
             self._seen_timestamp = max(self._seen_timestamp, timestamp)
-        if source:
+        if source and not from_station:
             self._accept_source(sysid, source)
         if self.key is not None and not signed:
             self.counters.unsigned_accepted += 1

@@ -53,8 +53,9 @@ class SecuritySection:
 
 @dataclass(frozen=True)
 class StationSection:
+    key_file: str = key(doc="32-byte key that verifies the station's commands and heartbeat, relative to the robot file; a key apart from the team's (docs/design.md section 10): the same bytes are refused")
     system_id: int = key(250, "the station's MAVLink system id (not a robot id)", (lambda v: 1 <= v <= 254, "must be in 1..254"))
-    key_file: str | None = key(None, "32-byte key that verifies the station's commands and heartbeat, relative to the robot file (a key apart from the team's: docs/design.md section 10); null = the team key")
+    start_late_max: float = key(0.5, "a START heard more than this long (s) after its start time is refused: a robot that missed the first copies does not start out of step", (lambda v: 0 < v <= 60, "must be in (0, 60] s"))
     status_rate: float = key(2.0, "robot status messages a second to the station (QBOT_STATUS, 66 bytes signed)", (lambda v: 0.1 <= v <= 20, "must be in [0.1, 20] Hz"))
     info_every: int = key(10, "a QBOT_INFO (version, log file, uptime) after every this many statuses", (lambda v: 1 <= v <= 1000, "must be in 1..1000"))
 

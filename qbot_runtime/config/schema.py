@@ -87,6 +87,9 @@ def coerce(value: Any, tp: Any, path: str, source: str | None) -> Any:
         args = get_args(tp)
         if value is None and type(None) in args:
             return None
+        sections = [a for a in args if dataclasses.is_dataclass(a)]
+        if isinstance(value, dict) and len(sections) == 1:  # a section written out: its own error names the key
+            return coerce(value, sections[0], path, source)
         for arg in args:
             if arg is type(None):
                 continue

@@ -33,9 +33,9 @@ from qbot_runtime.errors import ConfigError
 class StationFile:
     scenario: str = key(doc="the team's scenario file, relative to this file")
     radio: str = key(doc="the station's radio URL: xbee://..., udp://...")
+    key_file: str = key(doc="32-byte key that signs the station's commands and heartbeat (the robots' station.key_file); a key apart from the team's")
     overrides: list[str] = key([], "scenario overrides, dotted.key=value (as the robot files')")
     system_id: int = key(250, "the station's MAVLink system id (the robots' station.system_id)", (lambda v: 1 <= v <= 254, "must be in 1..254"))
-    key_file: str | None = key(None, "32-byte key that signs the station's commands and heartbeat (the robots' station.key_file); null = the team key")
     team_key_file: str | None = key(None, "32-byte team key that verifies the robots' frames; null with allow_unsigned only")
     allow_unsigned: bool = key(False, "accept unsigned robot frames (benches without a key)")
     max_age: float | None = key(1.0, "freshness rule, s: as the robots' security.max_age", (lambda v: math.isfinite(v) and v > 0, "must be a positive number of seconds"))

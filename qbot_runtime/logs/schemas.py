@@ -113,9 +113,9 @@ CHANNELS: dict[str, dict] = {
         "t": T, "event": STR, "stalls": INT, "device": STR, "detail": STR}, required=("t", "event")),
     "/station": _object("qbot.StationEvent", "a station-run robot: a command and what it did, a phase change, "
                                              "the station's heartbeat lost or back, the first moving tick", {
-        "t": T, "event": {"enum": ["command", "phase", "station_lost", "station_heard", "moving"]},
+        "t": T, "event": {"enum": ["command", "phase", "station_lost", "station_heard", "moving", "estop_heartbeat"]},
         "phase": {"type": "string", "description": "the trial phase (after the event)"},
-        "command": STR, "session": {**INT, "description": "the sender's session (its start, Unix s)"},
+        "command": STR, "session": {**INT, "description": "the sender's session (a random number drawn when it started)"},
         "seq": {**INT, "description": "command sequence number"},
         "targets": {"anyOf": [{"const": "all"}, {"type": "array", "items": INT}], "description": "robots addressed"},
         "result": {"enum": ["done", "refused", "superseded"]},

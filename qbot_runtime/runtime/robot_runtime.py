@@ -38,6 +38,7 @@ from __future__ import annotations
 import collections
 import functools
 import gc
+import hmac
 import math
 import os
 import signal
@@ -150,6 +151,18 @@ def signal_range(sc) -> tuple[float, float]:
     return lo, hi
 
 
+def station_key_for(rc: RobotConfig, team_key: bytes | None) -> bytes:
+    """The key that verifies the station's frames (``station.key_file``); ConfigError when it
+    cannot be read or is the team key (a team key holder must not command the team)."""
+    path = rc.resolve(rc.file.station.key_file)
+    key = load_key(path)
+    if team_key is not None and hmac.compare_digest(key, team_key):
+        raise ConfigError("the station key is the team key: make one apart (the station signs commands with it, "
+                          "and whoever holds the team key must not command the team)", source=str(path),
+                          key="station.key_file")
+    return key
+
+
 def check_device_urls(rc: RobotConfig) -> dict[str, str]:
     """Every device URL parsed, its driver found and its options checked, before any opens.
 
@@ -216,8 +229,8 @@ class RobotRuntime:
         key = load_key(rc.resolve(sec.key_file)) if sec.key_file else None
         if key is None and not sec.allow_unsigned:
             raise ConfigError("no security.key_file and allow_unsigned is false", source=str(rc.path), key="security")
-        if rc.file.station is not None and rc.file.station.key_file:
-            load_key(rc.resolve(rc.file.station.key_file))  # a missing station key fails before any device opens
+        if rc.file.station is not None:
+            station_key_for(rc, key)  # a missing station key, or the team's, fails before any device opens
         self.seed_seq = np.random.SeedSequence(self.seed)
         fs = sc.failsafe
         try:
@@ -277,12 +290,12 @@ class RobotRuntime:
         st = rc.file.station
         station_keys = None
         if st is not None:
-            station_key = load_key(rc.resolve(st.key_file)) if st.key_file else key
-            station_keys = {st.system_id: station_key} if station_key is not None else None
+            station_keys = {st.system_id: station_key_for(rc, key)}
         self.codec = MavlinkCodec(self.id, key=key, link_id=sec.link_id, allow_unsigned=sec.allow_unsigned,
                                   max_age_s=sec.max_age, team=[r.id for r in sc.robots],
                                   station_id=None if st is None else st.system_id, sender_keys=station_keys)
-        self.link = None if st is None else StationLink(self.id, st.system_id, sc.failsafe.station_timeout)
+        self.link = None if st is None else StationLink(self.id, st.system_id, sc.failsafe.station_timeout,
+                                                        start_late_max=st.start_late_max)
         self._status_period = None if st is None else 1.0 / st.status_rate
         self._info_every = None if st is None else st.info_every
         self._next_status = -math.inf

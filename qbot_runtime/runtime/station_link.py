@@ -23,10 +23,17 @@ Phases (``QBOT_PHASE`` of the dialect)
 
 Commands (QBOT_COMMAND) are carried out once per (session, seq, command): every resend of a
 handled command is acknowledged again, with ``duplicate`` set and the first result, and
-nothing is done again. A command older (lower seq of the same session) than one already
-carried out for this robot is acknowledged ``superseded`` and not carried out, so a START
-resent late cannot undo a STOP; a STOP is never superseded (``qbot estop`` may speak in a
-session of the same second as the station's: its STOP is carried out whatever its seq). Commands not addressed to this robot are ignored. Replayed frames never
+nothing is done again. A command is ``superseded`` (acknowledged, not carried out) when a
+newer one of the same session that undoes it was already carried out for this robot, so a
+copy that arrives late cannot undo what came after it: START and ARM by a newer STOP, DISARM
+or START; RESTART by a newer STOP or HOLD; HOLD by a newer RESTART; DISARM by a newer ARM. A
+STOP is never superseded. A START whose time passed more than ``start_late_max`` ago is
+refused (``late``): a robot that heard only a late copy does not start out of step.
+
+The heartbeat's ``state`` bit 1 says the station's e-stop is in force (from a STOP to all
+until the next RESTART): a running robot that hears it and is not stopped by the station
+stops (``station_stop``), so a robot that missed every copy of the STOP stops at the next
+heartbeat it hears. Commands not addressed to this robot are ignored. Replayed frames never
 get this far: the codec refuses them by their signing timestamp.
 
 Wire codes of failsafe causes (QBOT_STATUS.cause, QBOT_COMMAND_ACK.cause): 0 for none, else
@@ -47,7 +54,7 @@ from qbot_runtime.comm.station_messages import (AckResult, Command, CommandAck, 
 CAUSE_CODES = ("non_finite", "loop_stall", "geofence", "mocap_timeout", "base_lost", "base_timeout", "log_error",
                "mocap_lost", "mocap_stale", "tracking_invalid", "no_pose", "sensor_lost", "signal_timeout",
                "radio_lost", "hold_timeout", "cleared", "restart", "start", "station_stop", "station_lost",
-               "station_hold", "not_armed", "running", "not_running", "station_silent")
+               "station_hold", "not_armed", "running", "not_running", "station_silent", "late")
 _CODE = {name: i + 1 for i, name in enumerate(CAUSE_CODES)}
 MODE_CODES = {"RUN": 0, "HOLD": 1, "STOP": 2}
 SESSIONS_KEPT = 8  #: sessions (station starts, e-stop tools) whose commands are remembered
@@ -77,10 +84,20 @@ class StationInputs:
     restart: bool = False  #: ask the failsafe to leave STOP on this tick
 
 
+#: what each command is undone by: a copy older than a carried-out one of these is superseded
+UNDONE_BY = {Command.START: (Command.STOP, Command.DISARM, Command.START),
+             Command.ARM: (Command.STOP, Command.DISARM),
+             Command.RESTART: (Command.STOP, Command.HOLD),
+             Command.HOLD: (Command.RESTART,),
+             Command.DISARM: (Command.ARM,),
+             Command.STOP: ()}
+ESTOP_BIT = 0x02  #: QBOT_STATION_HEARTBEAT.state: the station's e-stop is in force
+
+
 @dataclass
 class _Session:
-    acks: collections.OrderedDict = field(default_factory=collections.OrderedDict)  # seq -> CommandAck
-    newest: int = 0  #: newest seq carried out for this robot
+    acks: collections.OrderedDict = field(default_factory=collections.OrderedDict)  # (seq, command) -> CommandAck
+    done: dict = field(default_factory=dict)  #: command -> newest seq carried out (DONE) for this robot
 
 
 class StationLink:
@@ -98,9 +115,13 @@ class StationLink:
         wall-clock seconds since the Unix epoch (``time.time``): start times are UTC.
     """
 
-    def __init__(self, robot_id: int, station_id: int, station_timeout: float, wall=time.time):
+    def __init__(self, robot_id: int, station_id: int, station_timeout: float, wall=time.time,
+                 start_late_max: float = 0.5):
         self.robot_id, self.station_id = int(robot_id), int(station_id)
         self.timeout = float(station_timeout)
+        self.start_late_max = float(start_late_max)
+        self.estop_in_force = False  #: the newest heartbeat says the station's e-stop holds
+        self._estop_obeyed = False  # this robot stopped for it (a command or the heartbeat)
         self.wall = wall
         self.phase = Phase.WAITING
         self.hold = False
@@ -117,7 +138,7 @@ class StationLink:
         self._sessions: collections.OrderedDict[int, _Session] = collections.OrderedDict()
         self._pending: list[StationCommand] = []
         self._acks: list[CommandAck] = []  # ready to send
-        self._deferred: list[tuple[StationCommand, str]] = []  # RESTARTs: result after the decision
+        self._deferred: list[StationCommand] = []  # RESTARTs: result after the decision
         self._done: list[tuple[StationCommand, int, str | None]] = []  # results of this tick, for the acks
         self._events: list[dict] = []
         self._stop_now = False
@@ -135,6 +156,9 @@ class StationLink:
             if isinstance(msg, StationHeartbeat):
                 self.heartbeats += 1
                 self._heard(t, msg.session)
+                self.estop_in_force = bool(msg.state & ESTOP_BIT)
+                if not self.estop_in_force:
+                    self._estop_obeyed = False
             elif isinstance(msg, StationCommand):
                 self._heard(t, msg.session)
                 if not msg.addressed_to(self.robot_id):
@@ -166,6 +190,10 @@ class StationLink:
         pending, self._pending = sorted(self._pending, key=lambda c: (c.session, c.seq)), []
         for cmd in pending:
             self._carry_out(cmd, t)
+        if self.estop_in_force and not self._estop_obeyed and self.phase is Phase.RUNNING:
+            self._estop_obeyed = True  # missed every copy of the STOP, but hears the heartbeat say so
+            self._stop_now, self.hold = True, False
+            self._event(t, "estop_heartbeat", "the station's heartbeat says its e-stop is in force: stopped")
         silent = self.last_heard is not None and not t - self.last_heard < self.timeout
         if silent and not self.lost:
             self.lost = True
@@ -185,16 +213,17 @@ class StationLink:
             session = self._sessions[cmd.session] = _Session()
             while len(self._sessions) > SESSIONS_KEPT:
                 self._sessions.popitem(last=False)
+        self._sessions.move_to_end(cmd.session)  # the least recently used session is forgotten first
         self.commands += 1
-        if cmd.seq < session.newest and cmd.command is not Command.STOP:  # a STOP is never too late
+        c, phase = cmd.command, self.phase
+        if any(session.done.get(u, 0) > cmd.seq for u in UNDONE_BY[c]):
             self._result(cmd, t, AckResult.SUPERSEDED, None)
             return
-        session.newest = max(session.newest, cmd.seq)
-        c, phase = cmd.command, self.phase
         if c is Command.STOP:
             self.hold = False
             if phase is Phase.RUNNING:
                 self._stop_now = True
+                self._estop_obeyed = True
             elif phase is not Phase.WAITING:
                 self._set_phase(t, Phase.WAITING, "station_stop")
             self._result(cmd, t, AckResult.DONE, "station_stop")
@@ -207,7 +236,7 @@ class StationLink:
         elif c is Command.RESTART:
             self.hold = False
             self._restart_now = True
-            self._deferred.append((cmd, self._last_mode))
+            self._deferred.append(cmd)
         elif c is Command.ARM:
             if phase is Phase.RUNNING:
                 self._result(cmd, t, AckResult.REFUSED, "running")
@@ -219,7 +248,10 @@ class StationLink:
                     self._set_phase(t, Phase.ARMED, "arm")
                 self._result(cmd, t, AckResult.DONE, None)
         elif c is Command.START:
-            if phase in (Phase.ARMED, Phase.STARTING):
+            late = self.wall() - cmd.start_time if cmd.start_time > 0 else 0.0
+            if phase in (Phase.ARMED, Phase.STARTING) and late > self.start_late_max:
+                self._result(cmd, t, AckResult.REFUSED, "late")
+            elif phase in (Phase.ARMED, Phase.STARTING):
                 self.start_at = cmd.start_time if cmd.start_time > 0 else self.wall()
                 self._set_phase(t, Phase.STARTING, "start", start_time=self.start_at)
                 self._result(cmd, t, AckResult.DONE, None)
@@ -235,17 +267,19 @@ class StationLink:
 
     def after_decide(self, t: float, mode: str, cause, active: tuple = ()) -> None:
         """The failsafe's decision of this tick: the results of RESTARTs, and every ack's mode."""
-        for cmd, before in self._deferred:
-            if before == "STOP" and mode == "STOP":
-                self._result(cmd, t, AckResult.REFUSED, None if not active else str(active[0]))
+        for cmd in self._deferred:  # a RESTART is done when the robot is out of STOP after it
+            if mode == "STOP":
+                self._result(cmd, t, AckResult.REFUSED, str(active[0]) if active else (str(cause) if cause else None))
             else:
                 self._result(cmd, t, AckResult.DONE, None)
         self._deferred = []
         mode_code = MODE_CODES.get(mode, 0)
         for cmd, result, why in self._done:
+            session = self._sessions.get(cmd.session)
+            if result == AckResult.DONE and session is not None:
+                session.done[cmd.command] = max(session.done.get(cmd.command, 0), cmd.seq)
             ack = CommandAck(self.robot_id, cmd.session, cmd.seq, int(cmd.command), int(result), False, mode_code,
                              int(self.phase), cause_code(why))
-            session = self._sessions.get(cmd.session)
             if session is not None:
                 session.acks[(cmd.seq, cmd.command)] = ack
                 while len(session.acks) > SEQS_KEPT:

@@ -156,7 +156,7 @@ def _listener(rc: RobotConfig, dev, listen_s: float, done: threading.Event):
     station_keys = None
     if st is not None:
         try:
-            station_key = load_key(rc.resolve(st.key_file)) if st.key_file else key
+            station_key = load_key(rc.resolve(st.key_file))
         except QbotError:
             station_key = None
         station_keys = {st.system_id: station_key} if station_key is not None else None
@@ -277,6 +277,20 @@ def run_preflight(rc: RobotConfig, wait_s: float = 2.0, listen_s: float | None =
             reports.append(DeviceReport("key", str(path), False, error=str(exc)))
     elif not rc.file.security.allow_unsigned:
         reports.append(DeviceReport("key", "", False, error="no security.key_file and allow_unsigned is false"))
+    if rc.file.station is not None:  # a station-run robot verifies the station with a key of its own
+        from qbot_runtime.comm.mavlink_codec import load_key
+        from qbot_runtime.runtime.robot_runtime import station_key_for
+
+        path = rc.resolve(rc.file.station.key_file)
+        try:
+            team = load_key(rc.resolve(key_file)) if key_file else None
+        except QbotError:
+            team = None
+        try:
+            station_key_for(rc, team)
+            reports.append(DeviceReport("station key", str(path), True, {"bytes": 32, "station_id": rc.file.station.system_id}))
+        except QbotError as exc:
+            reports.append(DeviceReport("station key", str(path), False, error=str(exc)))
     return reports
 
 

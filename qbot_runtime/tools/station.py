@@ -17,14 +17,24 @@ robots'): ``/station/command`` (issued, every copy sent, done or timed out), ``/
 ``/robot<ID>/state``. :meth:`Station.step` is one pass of its loop; it never blocks. A listener
 (``on_message(kind, robot, message)``) sees everything too: the live view uses it.
 
-Sessions: the station's session is its start time (Unix seconds); a robot carries out each
-(session, seq) once. ``qbot estop`` speaks as the same system id with its own component id
-(2), so its signing stream and its session are its own.
+Sessions: a station's session is a random 32-bit number drawn from the operating system when
+it starts (an identity, not a simulation draw), so two stations, or a station and ``qbot
+estop``, never share one; a robot carries out each (session, seq, command) once. ``qbot
+estop`` speaks as the same system id with its own component id (2), so its signing stream
+is its own too.
+
+A STOP is never given up: it is resent until every addressed robot acknowledged it (or its
+run ended), and after ``command_timeout`` the station says which robots have not. A STOP to
+all also sets the heartbeat's e-stop bit until the next RESTART, so a robot that missed every
+copy stops at the first heartbeat it hears. A START is not resent after its start time (a
+robot refuses a late START anyway).
 """
 
 from __future__ import annotations
 
+import hmac
 import math
+import os
 import time
 from collections import deque
 from dataclasses import dataclass, field
@@ -35,7 +45,7 @@ from qbot_runtime.comm.station_messages import (AckResult, Command, CommandAck, 
                                                 RobotStatus, StationCommand, StationHeartbeat)
 from qbot_runtime.config.station_file import StationConfig
 from qbot_runtime.errors import ConfigError, PacketError, QbotError
-from qbot_runtime.runtime.station_link import cause_name
+from qbot_runtime.runtime.station_link import ESTOP_BIT, cause_name
 
 ESTOP_COMPONENT = 2
 
@@ -89,6 +99,7 @@ class Pending:
     next_send: float = 0.0
     finished: float | None = None
     timed_out: bool = False
+    overdue: bool = False  #: a STOP still unanswered after command_timeout (it is still sent)
     ended: frozenset = frozenset()  #: addressed robots whose run ended before they acknowledged
 
     @property
@@ -108,10 +119,10 @@ def station_codec(cfg: StationConfig, component_id: int = 1) -> MavlinkCodec:
     """The station's codec: signs with the station key, verifies the robots with the team key."""
     sf = cfg.file
     team_key = load_key(cfg.resolve(sf.team_key_file)) if sf.team_key_file else None
-    own = load_key(cfg.resolve(sf.key_file)) if sf.key_file else team_key
-    if own is None:
-        raise ConfigError("the station needs a key to sign its commands (key_file or team_key_file)",
-                          source=str(cfg.path), key="key_file")
+    own = load_key(cfg.resolve(sf.key_file))
+    if team_key is not None and hmac.compare_digest(own, team_key):
+        raise ConfigError("the station key is the team key: make one apart (robots refuse it)",
+                          source=str(cfg.resolve(sf.key_file)), key="key_file")
     robots = cfg.robots
     return MavlinkCodec(sf.system_id, key=own, link_id=sf.link_id, allow_unsigned=sf.allow_unsigned,
                         max_age_s=sf.max_age, team=robots, component_id=component_id,
@@ -129,7 +140,9 @@ class Station:
         self.codec = codec if codec is not None else station_codec(cfg)
         self.sid = cfg.file.system_id
         self.log, self.clock, self.wall = log, clock, wall
-        self.session = int(wall()) if session is None else int(session)
+        self.session = (int.from_bytes(os.urandom(4), "little") or 1) if session is None else int(session)
+        self.estop_in_force = False  #: a STOP to all was issued and no RESTART since (the heartbeat says so)
+        self.callback_errors = 0
         self.heartbeat = heartbeat
         self.command_timeout = cfg.file.command_timeout if command_timeout is None else float(command_timeout)
         self.on_message = on_message
@@ -145,6 +158,7 @@ class Station:
         self._next_heartbeat = -math.inf
         self._next_hb_log = -math.inf
         self._ack_time: dict[tuple[int, int], float] = {}  # (seq, robot) -> station time of its first ack
+        self._radio_note = -math.inf
 
     # -- sending -------------------------------------------------------------------------
     def _send(self, msg) -> bool:
@@ -159,6 +173,10 @@ class Station:
         """Issue a command (sent at once; resent by :meth:`step` until acknowledged)."""
         command = Command(command)
         team = set(self.robots)
+        if command is Command.STOP and targets is None:
+            self.estop_in_force = True
+        elif command is Command.RESTART:
+            self.estop_in_force = False
         if targets is not None:
             targets = frozenset(int(t) for t in targets)
             unknown = sorted(targets - team)
@@ -217,7 +235,8 @@ class Station:
         if self.heartbeat and now >= self._next_heartbeat:
             self._next_heartbeat = now + 1.0 / self.cfg.file.heartbeat_rate
             last = self.seq & 0xFFFF
-            self._send(StationHeartbeat(self.sid, now, self.session, last, 1 if self.trial_running else 0))
+            state = (1 if self.trial_running else 0) | (ESTOP_BIT if self.estop_in_force else 0)
+            self._send(StationHeartbeat(self.sid, now, self.session, last, state))
             self.heartbeats += 1
             if now >= self._next_hb_log:
                 self._next_hb_log = now + 1.0
@@ -228,7 +247,15 @@ class Station:
                 continue
             if not p.missing:
                 self._finish(p, now, False)
-            elif now - p.issued >= self.command_timeout:
+            elif p.cmd.command is Command.STOP:  # never given up: resent until answered, said when overdue
+                if not p.overdue and now - p.issued >= self.command_timeout:
+                    p.overdue = True
+                    self._note(now, f"{p.cmd.describe()}: no answer yet from robot{'s' if len(p.missing) > 1 else ''} "
+                                    f"{', '.join(map(str, p.missing))}; still sending")
+                if now >= p.next_send:
+                    self._send_copy(p, now)
+            elif now - p.issued >= self.command_timeout or (
+                    p.cmd.command is Command.START and p.cmd.start_time and self.wall() >= p.cmd.start_time):
                 self._finish(p, now, True)
             elif now >= p.next_send:
                 self._send_copy(p, now)
@@ -257,7 +284,9 @@ class Station:
         try:
             frames = self.radio.poll()
         except QbotError as exc:
-            self._note(now, f"radio: {exc}")
+            if now - self._radio_note >= 5.0:  # a lost radio: said every 5 s, not every pass
+                self._radio_note = now
+                self._note(now, f"radio: {exc}")
             return
         for payload, meta in frames:
             try:
@@ -296,7 +325,12 @@ class Station:
             else:
                 continue
             if self.on_message is not None:
-                self.on_message(kind, rid, msg)
+                try:
+                    self.on_message(kind, rid, msg)
+                except Exception as exc:  # noqa: BLE001 - the live view must never stop the heartbeat
+                    self.callback_errors += 1
+                    if self.callback_errors == 1 or self.callback_errors % 1000 == 0:
+                        self._note(now, f"live view error ({self.callback_errors}): {type(exc).__name__}: {exc}")
 
     def _ended(self, rid: int, now: float) -> None:
         """A robot's run ended: it answers no more commands (each pending one is told so)."""
@@ -314,7 +348,8 @@ class Station:
         if ack.session != self.session:
             return
         for p in self.commands:
-            if p.cmd.seq == ack.seq and ack.sender in p.robots and ack.sender not in p.acks:
+            if (p.cmd.seq == ack.seq and int(p.cmd.command) == ack.command and ack.sender in p.robots
+                    and ack.sender not in p.acks):
                 p.acks[ack.sender] = ack
                 self._ack_time[(ack.seq, ack.sender)] = now
                 break

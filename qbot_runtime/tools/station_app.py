@@ -13,9 +13,12 @@ every step was acknowledged. ``--estop-at S`` sends a STOP to all S seconds afte
 
 ``qbot estop CONFIG`` is the one-shot emergency stop from any shell: it asks the running
 station through its control socket (``.qbot-station-<system id>.sock`` beside the station
-file) to send STOP to all, or, when no station runs, opens the radio itself and sends STOP to
-all as the station's system id (component 2: its own signing stream and session) until every
-robot acknowledged it or ``command_timeout`` passed.
+file) to send STOP to all; the station answers "accepted" at once and the result when every
+robot answered (or when ``command_timeout`` passed, while it goes on sending). When no station
+answers within :data:`ACCEPT_TIMEOUT` (none runs, or it hangs), the tool opens the radio itself
+and sends STOP to all as the station's system id (component 2: its own signing stream and
+session) until every robot acknowledged it or ``--timeout`` passed. (A hung station on the same
+XBee holds its serial port; on a second radio, or over UDP, the robots hear the tool.)
 """
 
 from __future__ import annotations
@@ -36,6 +39,7 @@ from qbot_runtime.runtime.station_link import cause_name
 from qbot_runtime.tools.station import ESTOP_COMPONENT, Pending, Station, station_codec
 
 PERIOD = 0.01  #: s between two passes of the station's loop
+ACCEPT_TIMEOUT = 0.5  #: s qbot estop waits for the running station to take its e-stop
 
 
 def control_path(cfg: StationConfig) -> Path:
@@ -83,17 +87,25 @@ class ControlSocket:
             except (BlockingIOError, InterruptedError):
                 break
             if data.strip() == b"estop" and peer:
-                self.waiting.append((station.stop(), peer))
+                p = station.stop()
+                self.waiting.append((p, peer))
+                self._reply(peer, {"accepted": True, "seq": p.cmd.seq})  # at once: the tool knows we live
         for item in list(self.waiting):
             p, peer = item
             if p.done:
                 self.waiting.remove(item)
-                reply = {"seq": p.cmd.seq, "results": {str(k): v for k, v in p.results().items()},
-                         "missing": p.missing, "copies": p.copies}
-                try:
-                    self.sock.sendto(json.dumps(reply).encode(), peer)
-                except OSError:
-                    pass
+                self._reply(peer, {"seq": p.cmd.seq, "results": {str(k): v for k, v in p.results().items()},
+                                   "missing": p.missing, "copies": p.copies})
+            elif p.overdue and not getattr(p, "_told_overdue", False):  # a silent robot: say so, keep sending
+                p._told_overdue = True
+                self._reply(peer, {"seq": p.cmd.seq, "results": {str(k): v for k, v in p.results().items()},
+                                   "missing": p.missing, "copies": p.copies, "still_sending": True})
+
+    def _reply(self, peer, doc: dict) -> None:
+        try:
+            self.sock.sendto(json.dumps(doc).encode(), peer)
+        except OSError:
+            pass
 
     def close(self) -> None:
         self.sock.close()
@@ -146,8 +158,12 @@ class Keys:
             import tty
 
             if stream.isatty():
-                self.saved = termios.tcgetattr(stream.fileno())
-                tty.setcbreak(stream.fileno())
+                fd = stream.fileno()
+                self.saved = termios.tcgetattr(fd)
+                tty.setcbreak(fd)
+                attrs = termios.tcgetattr(fd)
+                attrs[0] &= ~termios.IXON  # Ctrl-S must not freeze the output, and with it the heartbeat
+                termios.tcsetattr(fd, termios.TCSADRAIN, attrs)
         except (ImportError, OSError, ValueError):
             self.saved = None
 
@@ -236,8 +252,11 @@ def run_trial(station: Station, duration: float, *, estop_at: float | None = Non
     start = station.start()
     _wait(station, lambda: start.done, cfg.command_timeout + 1.0, tick)
     if start.missing or any(a.result != AckResult.DONE for a in start.acks.values()):
-        station.stop()
-        raise TrialFailed(f"START not accepted: {_refusals(start)}")
+        why = _refusals(start)
+        stop = station.stop()  # those that accepted would start at the time: stop them, and know it
+        _wait(station, lambda: stop.done, cfg.command_timeout + 1.0, tick)
+        raise TrialFailed(f"START not accepted: {why}; STOP sent to all"
+                          + (f" (no answer from {', '.join(map(str, stop.missing))})" if stop.missing else ""))
     t0 = start.cmd.start_time
     print(f"qbot station: trial starts at {time.strftime('%H:%M:%S', time.gmtime(t0))}.{int(t0 % 1 * 1000):03d} UTC, "
           f"{duration:g} s", file=out, flush=True)
@@ -258,9 +277,38 @@ def run_trial(station: Station, duration: float, *, estop_at: float | None = Non
 
 
 # -- the commands ------------------------------------------------------------------------------
+def _open_radio(cfg: StationConfig):
+    """The station's radio, reopened with back-off when it fails (an unplugged XBee)."""
+    from qbot_runtime.runtime.reopen import wrap
+
+    fs = cfg.scenario.failsafe
+    opener = lambda: open_device("radio", cfg.file.radio)  # noqa: E731
+    return wrap("radio", opener(), opener, backoff=fs.reopen_backoff, backoff_max=fs.reopen_max)
+
+
+def _interrupt(*_):
+    raise KeyboardInterrupt
+
+
 def cmd_station(cfg: StationConfig, *, start: bool = False, duration: float | None = None,
                 estop_at: float | None = None, web: int | None = None, log_path: Path | None = None,
                 out=sys.stderr) -> int:
+    import signal
+
+    previous = {}
+    for sig in (signal.SIGTERM, signal.SIGHUP):  # like Ctrl-C: the terminal is restored, the log closed
+        try:
+            previous[sig] = signal.signal(sig, _interrupt)
+        except (ValueError, OSError):  # not the main thread
+            pass
+    try:
+        return _station(cfg, start, duration, estop_at, web, log_path, out)
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
+def _station(cfg, start, duration, estop_at, web, log_path, out) -> int:
     log_path = Path(log_path) if log_path else station_log_path(cfg)
     codec = station_codec(cfg)
     log = open_log(log_path, cfg)
@@ -269,7 +317,7 @@ def cmd_station(cfg: StationConfig, *, start: bool = False, duration: float | No
     view = None
     keys = None
     try:
-        radio = open_device("radio", cfg.file.radio)
+        radio = _open_radio(cfg)
         view = None
         if web is not None:
             from qbot_runtime.tools.live_view import LiveView
@@ -289,8 +337,13 @@ def cmd_station(cfg: StationConfig, *, start: bool = False, duration: float | No
                 view.tick()
 
         if start:
-            summary = run_trial(station, duration if duration is not None else cfg.scenario.sim.duration,
-                                estop_at=estop_at, tick=tick, out=out)
+            try:
+                summary = run_trial(station, duration if duration is not None else cfg.scenario.sim.duration,
+                                    estop_at=estop_at, tick=tick, out=out)
+            except KeyboardInterrupt:  # an unattended trial interrupted: the team stops with it
+                stop = station.stop()
+                _wait(station, lambda: stop.done, cfg.file.command_timeout + 1.0, tick)
+                raise
             print(json.dumps({"station": summary, "notes": [t for _, t in station.notes]}), flush=True)
             return 0
         keys = Keys()
@@ -341,13 +394,16 @@ def cmd_estop(cfg: StationConfig, *, timeout: float | None = None, out=sys.stdou
         me = path.with_name(f".qbot-estop-{os.getpid()}.sock")
         try:
             sock.bind(str(me))
-            sock.settimeout(timeout + 2.0)
+            sock.settimeout(ACCEPT_TIMEOUT)  # a live station says "accepted" at once; a hung one does not
             sock.sendto(b"estop", str(path))
-            reply = json.loads(sock.recv(4096).decode())
-            print(json.dumps({"via": "station", **reply}), file=out, flush=True)
-            return 0 if not reply["missing"] else 1
+            accepted = json.loads(sock.recv(4096).decode())
+            if accepted.get("accepted"):
+                sock.settimeout(timeout + 2.0)
+                reply = json.loads(sock.recv(4096).decode())
+                print(json.dumps({"via": "station", **reply}), file=out, flush=True)
+                return 0 if not reply["missing"] else 1
         except (OSError, ValueError):
-            pass  # no station behind the socket (a stale file): speak over the radio
+            pass  # no station behind the socket (a stale file, a hung station): speak over the radio
         finally:
             sock.close()
             try:

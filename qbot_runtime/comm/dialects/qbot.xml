@@ -84,14 +84,14 @@
     <message id="42103" name="QBOT_STATION_HEARTBEAT">
       <description>The station is alive (station.heartbeat_rate, 5 Hz); robots act on its loss after failsafe.station_timeout.</description>
       <field type="uint32_t" name="time_boot_ms" units="ms">Station time, mod 2^32.</field>
-      <field type="uint32_t" name="session">The station's session: its start time, Unix seconds.</field>
+      <field type="uint32_t" name="session">The station's session: a random number drawn when it starts.</field>
       <field type="uint16_t" name="last_seq">Newest command sequence number of the session (0: none).</field>
-      <field type="uint8_t" name="state">0 idle, 1 a trial is running.</field>
+      <field type="uint8_t" name="state">Bit 0: a trial is running; bit 1: the station's e-stop is in force (a STOP to all, until a RESTART).</field>
     </message>
     <message id="42104" name="QBOT_COMMAND">
-      <description>A station command; resent until every addressed robot acknowledged it. Each (session, seq) is carried out at most once.</description>
+      <description>A station command; resent until every addressed robot acknowledged it. Each (session, seq, command) is carried out at most once; a STOP is never given up.</description>
       <field type="uint64_t" name="start_time_us" units="us">START: the start time, UTC microseconds since 1970 (0: at once); else 0.</field>
-      <field type="uint32_t" name="session">The sender's session (its start time, Unix seconds).</field>
+      <field type="uint32_t" name="session">The sender's session (a random number drawn when it starts).</field>
       <field type="uint16_t" name="seq">Command sequence number within the session, from 1.</field>
       <field type="uint8_t" name="command" enum="QBOT_COMMAND_ID">What to do.</field>
       <field type="uint8_t" name="all">1: every robot (targets ignored); 0: the robots in targets.</field>
