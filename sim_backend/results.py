@@ -27,6 +27,7 @@ class RunResult:
     leader: np.ndarray = field(repr=False)  #: (n, K, 2) NaN where the robot hosts none
     le_t: np.ndarray = field(repr=False)  #: (n, K) LE_i(t)
     counters: dict = field(default_factory=dict)
+    event_t: list = field(default_factory=list, repr=False)  #: per robot, the times of its events (s)
 
     def start_distance(self, source) -> np.ndarray:
         return np.linalg.norm(self.hand[:, 0, :] - np.asarray(source), axis=1)

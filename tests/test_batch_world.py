@@ -49,6 +49,9 @@ def _compare_ticks(sc, seed, ticks, tol=1e-6, out=None):
         np.testing.assert_allclose(lead[informed], b.leader_positions()[informed], rtol=0, atol=tol)
         assert np.all(np.isnan(b.leader_positions()[~informed]))
     assert [nd.core.trigger.events for nd in w.nodes] == b.events.tolist()
+    # the recorded event times too (they feed the inter-event distributions of qbot sim --json)
+    assert [len(t) for t in w.event_t] == [len(k) for k in b.event_ticks] == b.events.tolist()
+    np.testing.assert_allclose(np.concatenate(w.event_t), np.concatenate(b.event_ticks) * b.dt, rtol=0, atol=1e-12)
     assert [nd.core.pf.resamples for nd in w.nodes] == b.pf_resamples.tolist()
     assert [nd.radio.counters.received for nd in w.nodes] == b.radio_received.tolist()
     assert [sum(e.lost for e in nd.core.neighbours) for nd in w.nodes] == \

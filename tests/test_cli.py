@@ -25,12 +25,25 @@ def test_sim_table_json_and_plots(tmp_path, capsys):
     assert text.startswith("paper_case1 [sim.duration=0.5, particle_filter.particles=500]:")
     assert "its paper table is not shown" in text
     doc = json.loads(out.read_text())
-    assert doc["runs"] == 2 and doc["seed"] == 4 and len(doc["robots"]) == 3
+    assert doc["run_count"] == 2 and doc["seed"] == 4 and len(doc["robots"]) == 3
     assert doc["scenario"].startswith("paper_case1 [") and doc["paper_table"] is None
     assert doc["overrides"] == ["sim.duration=0.5", "particle_filter.particles=500"]
-    assert set(doc["robots"][0]) == {"id", "fre_mean", "fre_std", "le_mean", "le_std"}
+    assert set(doc["robots"][0]) == {"id", "fre_mean", "fre_std", "fre_median", "fre_max", "le_mean", "le_std",
+                                     "le_median", "le_p90", "le_max", "inter_event_s"}
     assert doc["wall_s"] > 0
-    for name in ("trajectories.png", "localisation_error.png"):
+    # every run by itself, and the summary is theirs
+    assert [r["seed"] for r in doc["runs"]] == [4, 5]
+    for k, robot in enumerate(doc["robots"]):
+        per_run = [run["robots"][k] for run in doc["runs"]]
+        assert {tuple(sorted(x)) for x in per_run} == {("events", "filter_resets", "fre", "id", "le", "samples")}
+        les = [x["le"] for x in per_run]
+        assert robot["le_mean"] == pytest.approx(sum(les) / 2) and robot["le_max"] == max(les)
+        assert robot["le_median"] <= robot["le_p90"] <= robot["le_max"]
+        gaps = robot["inter_event_s"]
+        assert gaps["count"] == sum(x["events"] - 1 for x in per_run)  # one interval between two events
+        assert 0 < gaps["min"] <= gaps["median"] <= gaps["max"] <= 0.5
+    assert "LE median" in text and "LE worst" in text
+    for name in ("trajectories.png", "localisation_error.png", "le_distribution.png", "inter_event_times.png"):
         assert (tmp_path / "fig" / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 

@@ -341,7 +341,7 @@ def test_report_keeps_the_trials_of_different_scenarios_apart(tmp_path, capsys):
     assert "Table 3" not in out and "Table 4" not in out  # not the paper's settings: no paper columns
     doc = json.loads(out_json.read_text())
     assert [d["scenario"] for d in doc["scenarios"]] == [f"paper_case1 {label}", f"paper_case2 {label}"]
-    assert all(d["runs"] == 2 and len(d["robots"]) == 3 for d in doc["scenarios"])
+    assert all(d["run_count"] == 2 and len(d["robots"]) == 3 for d in doc["scenarios"])
     folders = sorted(p.name for p in (tmp_path / "plots").iterdir())
     assert [f.split("_paper_case")[0] for f in folders] == ["1", "2"] and "case1" in folders[0] and "case2" in folders[1]
 

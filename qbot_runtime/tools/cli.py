@@ -306,23 +306,38 @@ def cmd_sim(args) -> int:
     if args.log is not None:
         print(f"wrote trial logs to {args.log} (qbot report {args.log})")
     if args.json is not None:
-        doc = {"runs": args.runs, "seed": seed0,
-               "robots": [{"id": r.id, "fre_mean": r.fre_mean, "fre_std": r.fre_std,
-                           "le_mean": r.le_mean, "le_std": r.le_std} for r in rows],
+        from qbot_runtime.algorithm.metrics import interval_stats
+
+        doc = {"run_count": args.runs, "seed": seed0,
+               "robots": [{"id": r.id, "fre_mean": r.fre_mean, "fre_std": r.fre_std, "fre_median": r.fre_median,
+                           "fre_max": r.fre_max, "le_mean": r.le_mean, "le_std": r.le_std, "le_median": r.le_median,
+                           "le_p90": r.le_p90, "le_max": r.le_max,
+                           "inter_event_s": interval_stats([res.event_t[k] for res in results])}
+                          for k, r in enumerate(rows)],
+               "runs": [run_record(res) for res in results],
                "wall_s": wall, "scenario": sc.name, "trigger_rule": sc.trigger.rule,
                "overrides": list(args.overrides), "paper_table": sc.paper_table_name or None}
         _write(args.json, json.dumps(doc, indent=2) + "\n")
         print(f"wrote {args.json}")
     if args.plot is not None:
-        from qbot_runtime.tools.plots import plot_runs
+        from qbot_runtime.tools.plots import plot_distributions, plot_runs
 
         try:
             args.plot.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
             raise ConfigError(f"cannot create the plot folder ({exc.strerror})", source=str(args.plot)) from None
-        for path in plot_runs(sc, results, args.plot):
+        for path in plot_runs(sc, results, args.plot) + plot_distributions(sc, results, args.plot):
             print(f"wrote {path}")
     return 0
+
+
+def run_record(res) -> dict:
+    """One run of ``qbot sim --json``'s ``runs``: its seed, and per robot fre_i, LE_i, events,
+    ticks and filter resets (re-initialisations of its particle cloud)."""
+    resets = res.counters.get("pf_reinitialisations") or [0] * len(res.ids)
+    return {"seed": res.seed, "wall_s": res.wall_s,
+            "robots": [{"id": rid, "fre": res.fre[k], "le": res.le[k], "events": res.events[k],
+                        "samples": res.samples[k], "filter_resets": int(resets[k])} for k, rid in enumerate(res.ids)]}
 
 
 def _write(path: Path, text: str) -> None:

@@ -84,6 +84,49 @@ def plot_runs(sc: Scenario, results, out_dir: Path) -> list[Path]:
     return paths
 
 
+def plot_distributions(sc: Scenario, results, out_dir: Path) -> list[Path]:
+    """Two figures over the runs: each robot's final LE_i (one dot a run, the median and the 90th
+    percentile marked), and the distribution of the times between its events (log scale): a
+    trigger that has become periodic shows as one spike."""
+    plt = _pyplot()
+    out_dir = Path(out_dir)
+    paths = [out_dir / "le_distribution.png", out_dir / "inter_event_times.png"]
+    ids = results[0].ids
+    le = np.array([r.le for r in results])  # (runs, robots)
+    fig, ax = plt.subplots(figsize=(7, 4.5), constrained_layout=True)
+    rng = np.random.default_rng(0)  # jitter of the dots only: a drawing, not a simulation draw
+    for k, rid in enumerate(ids):
+        x = k + rng.uniform(-0.15, 0.15, len(results))
+        ax.plot(x, le[:, k], "o", alpha=0.6, ms=5)
+        ax.hlines([np.median(le[:, k]), np.percentile(le[:, k], 90)], k - 0.3, k + 0.3, colors=["k", "tab:red"],
+                  linestyles=["-", "--"])
+    ax.set_xticks(range(len(ids)), [f"robot {rid}" for rid in ids])
+    ax.set_yscale("log")
+    ax.set_ylabel("final LE_i (m)")
+    ax.set_title(f"{sc.name}: LE_i over {len(results)} run(s); median (black), 90th percentile (red dashed)")
+    ax.grid(True, which="both", alpha=0.3)
+    fig.savefig(paths[0], dpi=110)
+    plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(7, 4.5), constrained_layout=True)
+    dt = sc.sim.dt
+    for k, rid in enumerate(ids):
+        gaps = np.concatenate([np.diff(np.asarray(r.event_t[k])) for r in results if len(r.event_t) > k]
+                              or [np.zeros(0)])
+        if len(gaps):
+            bins = np.geomspace(max(dt, gaps.min()), max(gaps.max(), 2 * dt), 40)
+            ax.hist(gaps, bins=bins, histtype="step", lw=1.5, label=f"robot {rid} ({len(gaps)} intervals)")
+    ax.set_xscale("log")
+    ax.set_xlabel("time between two events of a robot (s)")
+    ax.set_ylabel("count")
+    ax.set_title(f"{sc.name}: inter-event times, trigger rule {sc.trigger.rule}")
+    ax.legend()
+    ax.grid(True, which="both", alpha=0.3)
+    fig.savefig(paths[1], dpi=110)
+    plt.close(fig)
+    return paths
+
+
 def plot_team(merged, png: Path) -> Path:
     """What the Foxglove layout of a merged trial shows, drawn from the merged file itself:
     the arena top-down with each robot's path, its last hand point, fused estimate and links,

@@ -207,7 +207,7 @@ def report(root: Path, json_path: Path | None = None, plot_dir: Path | None = No
         print(format_table(rows, sc.paper_table, sc.paper_table_name))
         clocks = {name: clock_check({r["robot"]: r["log"] for r in logs}) for name, logs in group.items()}
         print(_clock_summary(clocks))
-        docs.append({"runs": len(group), "seed": None,
+        docs.append({"run_count": len(group), "seed": None,
                      "robots": [{"id": r.id, "fre_mean": r.fre_mean, "fre_std": r.fre_std,
                                  "le_mean": r.le_mean, "le_std": r.le_std} for r in rows],
                      "wall_s": None, "scenario": scenario_name, "trials": list(group),

@@ -293,6 +293,7 @@ class BatchWorld:
         self.g = np.zeros(n)
         self.seq = np.zeros(n, np.int64)
         self.fired = np.zeros(n, bool)
+        self.event_ticks: list[list[int]] = [[] for _ in range(n)]  #: each robot's event ticks
         self.sendable = np.zeros(n, bool)
 
         # ||M|| of each robot's view, recomputed when the view's pattern changes
@@ -482,6 +483,9 @@ class BatchWorld:
         # fused and the leader as the robots used them this tick (act advances the bodies)
         K.act(t, self._team, self._tables, self._robots, self._out)
         self.samples += 1
+        if self.fired.any():  # the events' times, for their distribution (one call a tick without any)
+            for i in np.flatnonzero(self.fired):
+                self.event_ticks[i].append(k)
         sent = self.fired & self.sendable
         if sent.any():
             self.radio_sent += sent
@@ -549,7 +553,8 @@ class BatchWorld:
                 "packets_lost": (self.lost * self.have).sum(axis=1).tolist(),
                 "radio_dropped": self.radio_dropped.tolist(),
                 "m_norm_computed": self.m_computed,
-            })
+            },
+            event_t=[np.asarray(k, float) * self.dt for k in self.event_ticks])
 
 
 def run_batch(scenario: Scenario, seed: int, progress=None, noise_streams: str = "per_robot",

@@ -89,6 +89,7 @@ class World:
                 self.loggers.append(RobotLogger(log, node.core))
         self.k = 0
         self.last_outputs = [None] * n
+        self.event_t: list[list[float]] = [[] for _ in range(n)]  #: each robot's event times, s
 
     def step(self):
         """One tick: every node, then every body."""
@@ -99,6 +100,8 @@ class World:
             inp = node.sense(t)
             inp.may_broadcast = self.modes[i] is Mode.RUN
             out = node.core.step(inp)
+            if out.broadcast is not None:
+                self.event_t[i].append(t)
             dec, command = sup.decide(inp, out)
             self.modes[i] = dec.mode
             tx = node.act(out, command, hold=dec.mode is Mode.HOLD)
@@ -136,7 +139,8 @@ class World:
                 "bad_packets": [nd.bad_packets for nd in self.nodes],
                 "packets_lost": [sum(e.lost for e in nd.core.neighbours) for nd in self.nodes],
                 "failsafe_transitions": [sp.failsafe.transition_count for sp in self.supervisors],
-            })
+            },
+            event_t=[np.asarray(t) for t in self.event_t])
 
     def _sample(self, stepped: bool):
         """(body, hand, fused, leader) now, for :func:`~sim_backend.results.record_run`."""
