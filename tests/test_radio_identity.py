@@ -5,6 +5,7 @@ and `qbot preflight`'s listening step. Loopback and ptys only."""
 from __future__ import annotations
 
 import hashlib
+import re
 import threading
 import time
 
@@ -219,7 +220,10 @@ def test_listen_reports_senders_and_fails_on_two_sources_the_own_id_and_a_far_cl
         text = "\n".join(bad.problems)
         assert "robot 2 is heard from 2 sources" in text and "%s:%d" % two_b.address in text
         assert "own id 1 is on the air from %s:%d" % one.address in text
-        assert "robot 3" in text and "clock is -2.5" in text and "max_age 1 s" in text
+        assert "robot 3" in text and "max_age 1 s" in text
+        # its clock 2.5 s ahead, less the time the frames took on the way (a ms or so on a loaded machine)
+        offset = float(re.search(r"clock is (-?[0-9.]+) s", text).group(1))
+        assert -2.6 < offset < -2.4
         assert len(bad.problems) == 3
         doc = bad.as_dict()
         assert {h["robot_id"] for h in doc["heard"]} == {1, 2, 3} and doc["problems"] == bad.problems

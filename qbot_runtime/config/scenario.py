@@ -165,8 +165,8 @@ class ParticleFilterSection:
     predict_noise: Literal["uniform", "gaussian", "none"] = key("uniform", "'rand' of (11): uniform on [0,1] (paper), gaussian or none")
     resample_threshold: float = key(0.5, "resample when ESS < this x N; 1.0 resamples every step as the paper's text", (probability, "must be in [0, 1]"))
     resampler: Literal["systematic", "stratified", "multinomial"] = key("systematic", "resampling scheme")
-    roughening: float = key(0.05, "K of roughening jitter sigma = K x E x N^(-1/2) after a resample (0 = off)", (non_negative, "must be >= 0"))
-    min_jitter: float = key(0.002, "floor of the roughening sigma in m, so a collapsed cloud can still move", (non_negative, "must be >= 0"))
+    roughening: float = key(0.2, "K of roughening jitter sigma = K x E x N^(-1/2) after a resample, E the cloud's extent (0 = off); 0.2 keeps the cloud from collapsing while the robots stand still (0.05 left 1 run in 3 of case 1 beyond 0.3 m)", (non_negative, "must be >= 0"))
+    min_jitter: float = key(0.01, "floor of the roughening sigma in m, so a collapsed cloud can still move (0.002 let one creep 0.24 m in 10 s)", (non_negative, "must be >= 0"))
 
 
 @dataclass(frozen=True)
