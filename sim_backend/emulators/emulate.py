@@ -30,6 +30,7 @@ printing a fixed value), a base emulator's ``muted`` flag (Kobuki: no feedback; 
 
 from __future__ import annotations
 
+import gc
 import math
 import os
 import shutil
@@ -94,6 +95,15 @@ class Emulation:
 
     def start(self) -> "Emulation":
         sc = self.sc
+        # The emulators' threads keep real time only while the host process lets them run. A
+        # full garbage collection of a large heap (a test runner after hundreds of tests, a
+        # notebook) holds the GIL for a second: the NatNet stream stops and every robot's pose
+        # goes stale. Collect once now and move everything alive out of the collector's reach
+        # (gc.freeze), so later collections walk only what is new; close() puts it back.
+        self._froze = gc.get_freeze_count() == 0
+        if self._froze:
+            gc.collect()
+            gc.freeze()
         try:
             self.world.start()
             air = XBeeAir(np.random.default_rng(self._seqs[0]), range_m=sc.radio.range, loss=sc.radio.loss,
@@ -232,6 +242,9 @@ class Emulation:
                 pass
         self.devices.clear()
         self.world.close()
+        if getattr(self, "_froze", False):
+            self._froze = False
+            gc.unfreeze()
 
     def __enter__(self):
         return self.start()
