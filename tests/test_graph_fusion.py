@@ -1,5 +1,7 @@
 """Eq. (9), M, and the fusion (15) with given adjacency."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -43,3 +45,24 @@ def test_fusion_eq15_hand_computed():
     # a_ii = 0 leaves the robot's own estimate out, as (15) is printed
     assert fuse_all(est, a, include_self=False)[0].tolist() == [3.0, 5.0]
     assert np.all(np.isnan(fuse(est, [0, 0, 0])))
+
+
+def test_components_and_a_team_that_starts_disconnected(capsys, tmp_path):
+    import json
+
+    from qbot_runtime.algorithm.graph import components, start_components
+    from qbot_runtime.config.scenario import load_scenario
+    from qbot_runtime.tools.cli import main
+
+    a = np.zeros((5, 5), bool)
+    a[0, 1] = a[1, 0] = a[1, 2] = a[2, 1] = True  # 0-1-2, then 3 and 4 alone
+    assert components(a) == [[0, 1, 2], [3], [4]]
+    root = Path(__file__).resolve().parents[1] / "config"
+    assert start_components(load_scenario(root / "scenarios" / "disconnected_start.yaml")) == [[1], [2], [3]]
+    assert start_components(load_scenario(root / "scenarios" / "sparse_chain.yaml")) == [[1, 2, 3, 4, 5]]
+    out = tmp_path / "d.json"
+    assert main(["sim", str(root / "scenarios" / "disconnected_start.yaml"), "--quiet", "--json", str(out),
+                 "--set", "sim.duration=0.1", "--set", "particle_filter.particles=200"]) == 0
+    assert "the team starts disconnected: 3 groups" in capsys.readouterr().out
+    doc = json.loads(out.read_text())
+    assert doc["connected_at_start"] is False and doc["start_groups"] == [[1], [2], [3]]

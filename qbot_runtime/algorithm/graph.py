@@ -34,3 +34,33 @@ def leader_matrix(adjacency: np.ndarray, leader_links) -> np.ndarray:
 def spectral_norm(m: np.ndarray) -> float:
     """||M||, the induced 2-norm (largest singular value)."""
     return float(np.linalg.norm(m, 2)) if m.size else 0.0
+
+
+def components(adjacency: np.ndarray) -> list[list[int]]:
+    """The connected components of an undirected graph, as lists of node indices (sorted,
+    the components in the order of their smallest node)."""
+    n = len(adjacency)
+    seen = [False] * n
+    out = []
+    for s in range(n):
+        if seen[s]:
+            continue
+        seen[s], stack, comp = True, [s], []
+        while stack:
+            i = stack.pop()
+            comp.append(i)
+            for j in np.flatnonzero(adjacency[i]):
+                if not seen[j]:
+                    seen[j] = True
+                    stack.append(int(j))
+        out.append(sorted(comp))
+    return out
+
+
+def start_components(scenario) -> list[list[int]]:
+    """Which robots of a scenario can hear each other at the start (radio range on the
+    starting hand positions): one list of robot ids per connected group. More than one group
+    is a team that starts disconnected: each group localises alone until they meet."""
+    ids = [r.id for r in scenario.robots]
+    pos = np.array([r.position for r in scenario.robots], float)
+    return [[ids[i] for i in comp] for comp in components(adjacency_by_range(pos, scenario.radio.range))]

@@ -301,6 +301,12 @@ def cmd_sim(args) -> int:
     print(f"{sc.name}: {args.runs} run(s), seeds {seeds[0]}..{seeds[-1]}, {sc.sim.duration:g} s at "
           f"{sc.sim.dt * 1000:g} ms, N = {sc.particle_filter.particles}, trigger rule {rule}, {wall:.1f} s wall")
     print(format_table(rows, sc.paper_table, sc.paper_table_name))
+    from qbot_runtime.algorithm.graph import start_components
+
+    groups = start_components(sc)
+    if len(groups) > 1:
+        print(f"the team starts disconnected: {len(groups)} groups out of each other's radio range "
+              f"({sc.radio.range:g} m): {', '.join(str(g) for g in groups)}")
     if args.overrides and not sc.paper_table and load_scenario(args.config).paper_table:
         print(f"(the --set values change the settings of {args.config}: its paper table is not shown beside them)")
     if args.log is not None:
@@ -315,6 +321,7 @@ def cmd_sim(args) -> int:
                            "inter_event_s": interval_stats([res.event_t[k] for res in results])}
                           for k, r in enumerate(rows)],
                "runs": [run_record(res) for res in results],
+               "connected_at_start": len(groups) == 1, "start_groups": groups,
                "wall_s": wall, "scenario": sc.name, "trigger_rule": sc.trigger.rule,
                "overrides": list(args.overrides), "paper_table": sc.paper_table_name or None}
         _write(args.json, json.dumps(doc, indent=2) + "\n")
