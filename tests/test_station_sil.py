@@ -65,6 +65,21 @@ class WheelWatch:
             assert end > rest + 0.3, "watched too briefly after the e-stop"
 
 
+def after_start(seconds: float, action):
+    """An on_start hook of run_sil: ``action(procs)`` in a thread, ``seconds`` after the station says
+    the trial starts (the station is the last process)."""
+    def hook(procs):
+        def later():
+            out = procs[-1].out
+            deadline = time.monotonic() + 60
+            while time.monotonic() < deadline and "trial starts" not in out.read_text(errors="replace"):
+                time.sleep(0.05)
+            time.sleep(seconds)
+            action(procs)
+        threading.Thread(target=later, daemon=True).start()
+    return hook
+
+
 def _station_result(trial):
     lines = [x for x in (trial / "station.out").read_text().splitlines() if x.startswith("{")]
     return json.loads(lines[-1])["station"]
@@ -152,18 +167,13 @@ def test_qbot_estop_goes_through_the_running_station(tmp_path):
     watch = WheelWatch()
     answers = {}
 
-    def estop_later(procs):
-        def later():
-            station_out = procs[-1].out
-            deadline = time.monotonic() + 60
-            while time.monotonic() < deadline and "trial starts" not in station_out.read_text(errors="replace"):
-                time.sleep(0.1)
-            time.sleep(2.5)  # 1 s of start delay, then 1.5 s of trial
-            answers["t"] = time.time()
-            answers["run"] = subprocess.run([sys.executable, "-m", "qbot_runtime.tools.cli", "estop",
-                                             str(tmp_path / "devices" / "station.yaml")],
-                                            capture_output=True, text=True, timeout=30)
-        threading.Thread(target=later, daemon=True).start()
+    def estop(procs):
+        answers["t"] = time.time()
+        answers["run"] = subprocess.run([sys.executable, "-m", "qbot_runtime.tools.cli", "estop",
+                                         str(tmp_path / "devices" / "station.yaml")],
+                                        capture_output=True, text=True, timeout=30)
+
+    estop_later = after_start(2.5, estop)  # 1 s of start delay, then 1.5 s of trial
 
     try:
         procs, trial = run_sil(CONFIG / "paper_experiment.yaml", tmp_path, 4.0, overrides=FAST, on_start=estop_later,
@@ -200,3 +210,36 @@ def test_qbot_estop_without_a_station_speaks_over_the_radio_itself(tmp_path):
             outs = [p.communicate(timeout=30)[0] for p in procs]
     for out in outs:  # each robot heard the stop while it waited, and carried it out once
         assert out.count("station: stop #1: done") == 1, out
+
+
+def test_a_station_that_dies_mid_trial_stops_every_wheel(tmp_path):
+    """failsafe.station_lost (stop, the default) on the bodies: SIGKILL the station 1.5 s into the
+    trial; every robot must stop its wheels once station_timeout (1 s) has passed, and stay stopped."""
+    import signal
+
+    watch = WheelWatch()
+    killed = {}
+
+    def kill(procs):
+        procs[-1].proc.send_signal(signal.SIGKILL)
+        killed["t"] = time.time()
+
+    kill_station_later = after_start(2.5, kill)  # 1 s of start delay, then 1.5 s of trial
+
+    try:
+        procs, trial = run_sil(CONFIG / "paper_experiment.yaml", tmp_path, 4.0, overrides=FAST,
+                               on_start=kill_station_later, emulation_hook=watch)
+    finally:
+        watch.close()
+    assert [p.returncode for p in procs[:3]] == [0, 0, 0] and procs[3].returncode == -signal.SIGKILL
+    t_kill = killed["t"]
+    assert watch.fastest(t_kill - 0.5, t_kill) > 0.1  # the team was moving
+    for rid in (1, 2, 3):
+        stops = [(t, m) for _, t, m in open_log(trial / f"robot{rid}.mcap").messages("/failsafe")
+                 if m.get("to") == "STOP"]
+        assert stops and stops[0][1]["cause"] == "station_lost"
+        assert t_kill + 0.8 < stops[0][0] < t_kill + 1.5  # the last heartbeat came up to 0.2 s before the kill
+    # on the bodies: the wheels stop by the time the last robot's STOP and its braking are over, and stay stopped
+    last = max(t for rid in (1, 2, 3) for _, t, m in open_log(trial / f"robot{rid}.mcap").messages("/failsafe")
+               if m.get("to") == "STOP")
+    watch.assert_stopped_after(last - 0.01)

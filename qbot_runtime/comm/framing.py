@@ -20,8 +20,10 @@ Counters: ``frames`` delivered, ``bad_checksum``, ``malformed``, ``bad_length``,
 
 from __future__ import annotations
 
+import abc
 
-class ResyncParser:
+
+class ResyncParser(abc.ABC):
     """The frames of a byte stream (see the module docstring); subclass it per protocol."""
 
     HEADER: bytes = b""
@@ -43,16 +45,16 @@ class ResyncParser:
         """Damaged frames and skipped bytes seen so far."""
         return self.bad_checksum + self.malformed + self.bad_length + self.skipped_bytes
 
-    # -- protocol hooks -------------------------------------------------------------------
+    # -- protocol hooks (each protocol's parser defines both) --------------------------------
+    @abc.abstractmethod
     def _frame_length(self, buf: bytearray, i: int) -> int | None:
         """The whole length of the frame whose header is at ``buf[i]`` (at least
         ``head_bytes`` bytes are there); None when the length field is impossible."""
-        raise NotImplementedError
 
+    @abc.abstractmethod
     def _check(self, frame: bytes):
         """The decoded frame, or the name of the counter its failure goes to
         (``"bad_checksum"``, ``"malformed"``)."""
-        raise NotImplementedError
 
     def _count(self, counter: str, n: int = 1) -> None:
         setattr(self, counter, getattr(self, counter) + n)

@@ -52,7 +52,7 @@ import numpy as np
 from qbot_runtime.clocks import MonotonicClock
 from qbot_runtime.device_url import driver_class, open_base, open_device, parse_url
 from qbot_runtime.errors import ConfigError, QbotError
-from qbot_runtime.runtime.failsafe import LOST_CAUSES, Failsafe, Mode, Observation, Watchdog, command_for
+from qbot_runtime.runtime.failsafe import LOST_CAUSES, Decision, Failsafe, Mode, Observation, Watchdog, command_for
 from qbot_runtime.config.limits import check_memory
 from qbot_runtime.runtime.loop import FixedRateLoop, StageTimer, pin_cpus, status_line, try_realtime
 from qbot_runtime.comm.mavlink_codec import MavlinkCodec, load_key
@@ -491,7 +491,8 @@ class RobotRuntime:
                 self._send(RobotInfo(self.id, int(time.time() - self._start_wall), _version(),
                                      self.log_path.name if self.log_path else ""))
 
-    def _status(self, t: float, out: TickOutput, dec) -> RobotStatus:
+    def _status(self, t: float, out: TickOutput, dec, phase: Phase | None = None) -> RobotStatus:
+        """QBOT_STATUS now; ``phase`` overrides the link's (the last one of a run: ``ended``)."""
         body = self._last_body
         pose = (body.x, body.y, body.theta) if body is not None else (math.nan,) * 3
         tr = self.core.trigger
@@ -502,19 +503,16 @@ class RobotRuntime:
                 (RobotStatus.FLAG_DEVICE_LOST if any(self.devices[k].lost for k in KINDS) else 0)
         return RobotStatus(self.id, t, pose, out.fused if out.has_state else (math.nan, math.nan), tr.events,
                            overruns, communication_frequency(tr.events, tr.samples), self._battery_mv(),
-                           MODE_CODES[dec.mode.name], int(self.link.phase), cause_code(dec.cause), flags,
-                           out.neighbours)
+                           MODE_CODES[dec.mode.name], int(self.link.phase if phase is None else phase),
+                           cause_code(dec.cause), flags, out.neighbours)
 
     def _say_ended(self) -> None:
         """A station-run robot's last status: phase ``ended`` (the station expects no more acks)."""
         if getattr(self, "link", None) is None or "radio" not in self.devices or not hasattr(self, "core"):
             return
-        body = self._last_body
-        pose = (body.x, body.y, body.theta) if body is not None else (math.nan,) * 3
-        tr = self.core.trigger
-        self._send(RobotStatus(self.id, self.clock.now(), pose, (math.nan, math.nan), tr.events, 0,
-                               communication_frequency(tr.events, tr.samples), 0, MODE_CODES["STOP"],
-                               int(Phase.ENDED), 0))
+        t = self.clock.now()
+        stopped = Decision(Mode.STOP, None, None)
+        self._send(self._status(t, TickOutput(t, (0.0, 0.0), None, has_state=False), stopped, Phase.ENDED))
         time.sleep(0.05)  # the radio's writer sends it before the port closes
 
     def _battery_mv(self) -> int:

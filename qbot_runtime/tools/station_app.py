@@ -79,6 +79,7 @@ class ControlSocket:
         os.chmod(path, 0o600)  # only this user may stop the team from here
         self.sock.setblocking(False)
         self.waiting: list[tuple[Pending, str]] = []
+        self.told_overdue: set[int] = set()  #: STOPs whose tool was told that a robot is still silent
 
     def poll(self, station: Station) -> None:
         while True:
@@ -96,8 +97,8 @@ class ControlSocket:
                 self.waiting.remove(item)
                 self._reply(peer, {"seq": p.cmd.seq, "results": {str(k): v for k, v in p.results().items()},
                                    "missing": p.missing, "copies": p.copies})
-            elif p.overdue and not getattr(p, "_told_overdue", False):  # a silent robot: say so, keep sending
-                p._told_overdue = True
+            elif p.overdue and p.cmd.seq not in self.told_overdue:  # a silent robot: say so, keep sending
+                self.told_overdue.add(p.cmd.seq)
                 self._reply(peer, {"seq": p.cmd.seq, "results": {str(k): v for k, v in p.results().items()},
                                    "missing": p.missing, "copies": p.copies, "still_sending": True})
 
