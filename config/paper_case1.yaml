@@ -17,7 +17,7 @@ particle_filter:
 consensus: {alpha: 17.0, beta: 22.0}
 trigger:
   gamma: 0.1
-  rule: floor
+  rule: dynamic
 leader:
   step: 0.001                  # lambda
   offset: [0.3333333333333333, 0.3333333333333333]   # d_0

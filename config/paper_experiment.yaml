@@ -23,7 +23,7 @@ particle_filter:
   particles: 10000
   noise_variance: 5.0
 consensus: {alpha: 17.0, beta: 22.0}
-trigger: {gamma: 0.1, rule: floor, heartbeat: 0.5}
+trigger: {gamma: 0.1, rule: dynamic, heartbeat: 0.5}
 leader:
   step: 0.001
   v_max: 0.3

@@ -44,6 +44,8 @@ def _compare_ticks(sc, seed, ticks, tol=1e-6, out=None):
         assert m_world == b.m_norm.tolist(), f"tick {k}: ||M|| {m_world} against {b.m_norm.tolist()}"
         # g_i itself goes through math.hypot (Python's) here and libm's hypot there
         np.testing.assert_allclose([o.g for o in outs], b.g, rtol=1e-12, atol=tol)
+        # the dynamic rule's internal variable follows g_i, so it inherits g_i's tolerance
+        np.testing.assert_allclose([nd.core.trigger.eta for nd in w.nodes], b.eta, rtol=1e-9, atol=tol)
         informed = b.informed
         lead = np.array([o.leader if o.leader is not None else (np.nan, np.nan) for o in outs])
         np.testing.assert_allclose(lead[informed], b.leader_positions()[informed], rtol=0, atol=tol)
@@ -79,6 +81,26 @@ def test_matches_world_tick_for_tick_on_case1():
     fired, worst = _compare_ticks(sc, seed=3, ticks=400)
     assert fired > 3  # the comparison covered broadcasts, not only the first announcement
     assert worst == 0.0  # states in fact bit for bit (see the batch_world docstring for the limits)
+
+
+def test_matches_world_with_the_dynamic_trigger():
+    sc = short_case1("particle_filter.particles=500", "trigger.rule=dynamic", "trigger.theta=0.01",
+                     "trigger.decay=0.5", "trigger.eta0=0.002")
+    out = []
+    fired, worst = _compare_ticks(sc, seed=4, ticks=600, out=out)
+    assert fired > 3 and worst == 0.0
+    assert np.all(out[0].eta > 0.0)  # the variable moved away from eta0 and stayed >= 0
+
+
+@pytest.mark.parametrize("variant", [
+    ("consensus.own_state=broadcast", "trigger.hold=zero", "trigger.rule=floor"),  # as printed
+    ("consensus.own_state=broadcast", "trigger.hold=linear", "trigger.horizon=0.05"),
+    ("consensus.own_state=current", "trigger.hold=zero", "trigger.rule=literal"),
+])
+def test_matches_world_on_each_reading_of_35_and_17(variant):
+    sc = short_case1("particle_filter.particles=300", "radio.loss=0.2", "radio.latency=0.003", *variant)
+    fired, worst = _compare_ticks(sc, seed=6, ticks=500)
+    assert fired > 5 and worst == 0.0
 
 
 def test_matches_world_with_loss_latency_timeouts_and_unsorted_ids():

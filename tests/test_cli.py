@@ -62,6 +62,23 @@ def test_check_gains_states_theorem_1_honestly(capsys):
     assert "[    holds] beta > sqrt(alpha / u_min)" in out
 
 
+def test_check_gains_states_the_event_rule_and_measures_it(capsys):
+    # ||M|| = 4 here: 4 (2 17 3 + 22 50) = 4808/s, so epsilon 1 bounds the gap at 0.208 ms
+    assert main(["check-gains", CASE1, "--set", "particle_filter.particles=300", "--set", "sim.duration=2",
+                 "--measure"]) == 0
+    out = capsys.readouterr().out
+    assert "event rule (16)-(17): dynamic, hold linear" in out
+    assert "grows at most 4808/s" in out and "at least 0.208 ms" in out
+    assert "[    holds] dt (lambda + 1/theta) <= 1" in out
+    measured = [ln for ln in out.splitlines() if ln.strip().startswith("robot ")]
+    assert len(measured) == 3 and all("min " in ln and "fre_i" in ln for ln in measured)
+    # theta so small that eta may turn negative between ticks without the clamp: said
+    assert main(["check-gains", CASE1, "--set", "trigger.theta=0.0005"]) == 0
+    assert "[    FAILS] dt (lambda + 1/theta) <= 1" in capsys.readouterr().out
+    assert main(["check-gains", CASE1, "--set", "trigger.rule=literal"]) == 0
+    assert "no floor" in capsys.readouterr().out
+
+
 @pytest.mark.parametrize("args,needle", [
     (["sim", "no/such.yaml"], "no/such.yaml: file not found"),
     (["sim", CASE1, "--set", "particle_filter.partikles=3"], "unknown key 'partikles'"),
@@ -87,7 +104,7 @@ def test_malformed_config_via_the_installed_command(tmp_path):
 def test_config_keys_lists_defaults(capsys):
     assert main(["config-keys"]) == 0
     out = capsys.readouterr().out
-    assert "field.log_base = 'e'" in out and "trigger.rule = 'floor'" in out
+    assert "field.log_base = 'e'" in out and "trigger.rule = 'dynamic'" in out and "consensus.own_state = 'current'" in out
 
 
 def test_every_option_of_every_command_says_what_it_does():

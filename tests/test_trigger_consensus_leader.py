@@ -61,6 +61,49 @@ def test_floor_rule_suppresses_small_drift():
     assert not flo.decide(1.0, 1.0, (0.1, 0.0), Z, 0.0, Z, Z, Z, Z)
 
 
+def test_dynamic_rule_hand_computed():
+    """eta' = -lambda eta - g_i by explicit Euler on the sample times; fire when theta g_i > eta."""
+    trig = EventTrigger(TriggerSection(rule="dynamic", floor=1.0, gamma=0.5, theta=0.1, decay=2.0,
+                                       eta0=0.05), 1.0, 1.0)
+    assert trig.decide(0.0, 1.0, Z, Z, 0.0, Z, Z, (0.4, 0.0), Z)  # announces; h = 0: eta stays
+    assert trig.eta == 0.05
+    # g = |e_x| - 0.5 |y| - 1 = 1.1 - 0.2 - 1 = -0.1 < 0: no event, eta grows by 0.01 (0.1 - 2 0.05)
+    assert not trig.decide(0.01, 1.0, (1.1, 0.0), Z, 0.0, Z, Z, (0.4, 0.0), Z)
+    assert trig.eta == pytest.approx(0.05 - 0.01 * (2.0 * 0.05 - 0.1))
+    # g = 0.3 > 0 but theta g = 0.03 < eta = 0.05: the floor rule would fire, this one waits
+    eta = trig.eta
+    assert not trig.decide(0.02, 1.0, (1.5, 0.0), Z, 0.0, Z, Z, (0.4, 0.0), Z)
+    assert trig.eta == pytest.approx(eta - 0.01 * (2.0 * eta + 0.3))
+    # g = 1.3: theta g = 0.13 > eta: fires; eta then advances with the drift zeroed (g = -0.2 - 1)
+    eta = trig.eta
+    assert trig.decide(0.03, 1.0, (2.5, 0.0), Z, 0.0, Z, Z, (0.4, 0.0), Z)
+    assert trig.eta == pytest.approx(eta - 0.01 * (2.0 * eta - 1.2))
+    assert trig.events == 2
+
+
+@given(rate=st.floats(0.5, 50.0), theta=st.floats(1e-3, 1.0), decay=st.floats(0.01, 10.0))
+def test_dynamic_rule_waits_at_least_as_long_as_the_floor_rule(rate, theta, decay):
+    """On a drift growing linearly from each event (g_i = rate tau - epsilon), the first event of the
+    dynamic rule never comes before the floor rule's (Girard 2015, Theorem 1), and eta stays >= 0."""
+    flo = EventTrigger(TriggerSection(rule="floor", floor=1.0), 1.0, 1.0)
+    dyn = EventTrigger(TriggerSection(rule="dynamic", floor=1.0, theta=theta, decay=decay), 1.0, 1.0)
+    first = {}
+    for name, trig in (("floor", flo), ("dynamic", dyn)):
+        trig.decide(0.0, 1.0, Z, Z, 0.0, Z, Z, Z, Z)
+        last = 0.0
+        for k in range(1, 20_000):
+            t = k * 1e-3
+            if trig.decide(t, 1.0, (rate * (t - last), 0.0), Z, 0.0, Z, Z, Z, Z):
+                first.setdefault(name, []).append(t - last)
+                last = t
+            assert trig.eta >= 0.0
+            if len(first.get(name, ())) == 3:
+                break
+    assert first["dynamic"][0] >= first["floor"][0] - 1e-9
+    # and over three events it has waited longer in total unless theta makes it the floor rule
+    assert sum(first["dynamic"]) >= sum(first["floor"]) - 3e-3
+
+
 def test_communication_frequency_eq36():
     assert communication_frequency(25, 1000) == pytest.approx(2.5)
     assert communication_frequency(0, 0) == 0.0

@@ -6,7 +6,7 @@ arena: {x_min: 0.0, x_max: 30.0, y_min: 0.0, y_max: 30.0}
 particle_filter: {particles: 10000, noise_variance: 5.0}
 field: {noise_variance: 5.0}
 consensus: {alpha: 17.0, beta: 22.0}
-trigger: {gamma: 0.1, rule: floor}
+trigger: {gamma: 0.1, rule: dynamic}
 leader: {step: 0.001, offset: [2.0, 0.0]}
 radio: {range: 1.5}
 robots:

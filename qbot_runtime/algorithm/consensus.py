@@ -7,6 +7,11 @@ with j = 0 the virtual leader (offset d_0). Every state on the right is the last
 *broadcast* one, as the paper writes it, so u_i is piecewise constant: it changes only when
 robot i or one of its neighbours triggers. With all offsets zero (35) is (18).
 In terms of the formation errors y_i, z_i of the trigger, u_i = alpha y_i + beta z_i.
+
+RobotCore's defaults read it otherwise (docs/design.md section 4): the robot's own state and
+its leader's are taken now (``consensus.own_state: current``), and a neighbour's broadcast
+position moves on with its broadcast velocity (``trigger.hold: linear``); the function below
+takes whatever states it is given.
 """
 
 from __future__ import annotations

@@ -13,8 +13,19 @@ sum_j a_ij(v_j - v_i) (j = 0 the leader) computed from the last broadcast states
 Rule ``literal`` is (17) as written. Once the team has converged y_i, z_i -> 0, the
 threshold vanishes and (17) fires at almost every step (25-60 % in docs/design.md's measurement);
 rule ``floor`` subtracts a constant epsilon, a standard variant in the event-triggered
-literature. ``min_interval`` enforces a minimum inter-event time (a real radio needs one),
-``heartbeat`` a maximum one (neighbours time out otherwise).
+literature. Rule ``dynamic`` (the default) is the floor rule with the internal dynamic
+variable of Girard 2015 ("Dynamic triggering mechanisms for event-triggered control",
+IEEE TAC 60(7)):
+
+    eta' = -lambda eta - g_i,      fire when theta g_i > eta                (Girard's (14)-(15))
+
+integrated by explicit Euler over the sample times, with g_i taken after this tick's decision
+(an event zeroes the drift). eta >= 0 stores the slack of the quiet periods, so the rule never
+fires before the floor rule would. ``min_interval`` enforces a minimum inter-event time (a real
+radio needs one), ``heartbeat`` a maximum one (neighbours time out otherwise).
+
+What e_x is measured against (``trigger.hold``) is the caller's: RobotCore passes the drift
+from the state at t_s held (``zero``) or moved on with its velocity (``linear``).
 """
 
 from __future__ import annotations
@@ -28,13 +39,20 @@ def _norm(v) -> float:
     return math.hypot(v[0], v[1])
 
 
-def trigger_function(m_norm: float, alpha: float, beta: float, gamma: float,
-                     e_x, e_v, a_i0: float, e_x0, e_v0, y_i, z_i, floor: float = 0.0) -> float:
-    """g_i(t) of (17), minus ``floor`` (0 for the literal rule)."""
+def trigger_terms(m_norm: float, alpha: float, beta: float, gamma: float,
+                  e_x, e_v, a_i0: float, e_x0, e_v0, y_i, z_i) -> tuple[float, float]:
+    """The two sides of (17): (drift, threshold), g_i = drift - threshold."""
     drift = m_norm * _norm((alpha * e_x[0] + beta * e_v[0], alpha * e_x[1] + beta * e_v[1]))
     if a_i0:
         drift += a_i0 * _norm((alpha * e_x0[0] + beta * e_v0[0], alpha * e_x0[1] + beta * e_v0[1]))
     threshold = gamma * (alpha * _norm(y_i) + beta * _norm(z_i))
+    return drift, threshold
+
+
+def trigger_function(m_norm: float, alpha: float, beta: float, gamma: float,
+                     e_x, e_v, a_i0: float, e_x0, e_v0, y_i, z_i, floor: float = 0.0) -> float:
+    """g_i(t) of (17), minus ``floor`` (0 for the literal rule)."""
+    drift, threshold = trigger_terms(m_norm, alpha, beta, gamma, e_x, e_v, a_i0, e_x0, e_v0, y_i, z_i)
     return drift - threshold - floor
 
 
@@ -44,7 +62,10 @@ class EventTrigger:
     def __init__(self, cfg: TriggerSection, alpha: float, beta: float):
         self.cfg = cfg
         self.alpha, self.beta = alpha, beta
-        self.floor = cfg.floor if cfg.rule == "floor" else 0.0
+        self.floor = cfg.floor if cfg.rule in ("floor", "dynamic") else 0.0
+        self.dynamic = cfg.rule == "dynamic"
+        self.eta = cfg.eta0  #: the internal variable of rule 'dynamic'
+        self._t_prev: float | None = None
         self.last_event: float | None = None
         self.events = 0
         self.samples = 0
@@ -58,18 +79,29 @@ class EventTrigger:
         event is counted and t_s, the state at t_s, stay as they were.
         """
         self.samples += 1
-        self.g = trigger_function(m_norm, self.alpha, self.beta, self.cfg.gamma,
-                                  e_x, e_v, a_i0, e_x0, e_v0, y_i, z_i, self.floor)
+        drift, threshold = trigger_terms(m_norm, self.alpha, self.beta, self.cfg.gamma,
+                                         e_x, e_v, a_i0, e_x0, e_v0, y_i, z_i)
+        self.g = g = drift - threshold - self.floor
+        if self.dynamic:
+            h = 0.0 if self._t_prev is None else t - self._t_prev
+            self._t_prev = t
+            cond = self.cfg.theta * g > self.eta
+        else:
+            cond = g > 0.0
         if self.last_event is None:
             fire = True  # the first tick announces the robot
         else:
             since = t - self.last_event
-            fire = (self.g > 0.0 and since >= self.cfg.min_interval - 1e-12) or (
+            fire = (cond and since >= self.cfg.min_interval - 1e-12) or (
                 self.cfg.heartbeat > 0.0 and since >= self.cfg.heartbeat - 1e-12)
         fire = fire and allowed
         if fire:
             self.last_event = t
             self.events += 1
+        if self.dynamic:
+            # eta' = -lambda eta - g_i, with g_i after this tick's decision: an event zeroes the drift
+            g_after = -threshold - self.floor if fire else g
+            self.eta = max(0.0, self.eta - h * (self.cfg.decay * self.eta + g_after))
         return fire
 
     @property

@@ -15,6 +15,19 @@ eigenvalues of the closed loop (19) without trigger errors,
     d/dt (y, z) = [[0, I], [-alpha M, -beta M]] (y, z),
 
 whose real parts must be negative.
+
+The event rule (:func:`trigger_report`). With a floor epsilon > 0 the static rule cannot fire
+before its drift has grown by epsilon, so its inter-event times are at least
+epsilon / r_max, r_max a bound on the rate of growth of the own-state drift of (17):
+||M|| (2 alpha v_max + beta u_max) (|d e_x / dt| <= 2 v_max with either hold, |d e_v / dt| <= u_max).
+The leader's term has no such bound: v_0 of (32) jumps when the fused estimate does, so that
+term can fire at the next tick. Rule ``dynamic`` (Girard 2015, "Dynamic triggering mechanisms
+for event-triggered control", IEEE TAC 60(7), Theorem 1) fires when theta g_i > eta with
+eta' = -lambda eta - g_i: eta stays >= 0, so it never fires before the floor rule would, and its
+inter-event times are at least the floor rule's. In discrete time (explicit Euler on the tick
+dt) eta stays >= 0 without the clamp when dt (lambda + 1/theta) <= 1. As the bound is usually
+below one tick, ``qbot check-gains --measure`` also runs the scenario once and reports the
+measured inter-event times.
 """
 
 from __future__ import annotations
@@ -95,6 +108,35 @@ def check_gains(sc: Scenario) -> GainReport:
     return GainReport(a, b, M, m_norm, u_min, k1, connected, beta_bound, eig, conds)
 
 
+def trigger_report(sc: Scenario, m_norm: float) -> list[str]:
+    """The event rule's parameters, its guaranteed minimum inter-event time and, for rule
+    ``dynamic``, the discrete-time condition on theta and lambda (module docstring)."""
+    tr, dt = sc.trigger, sc.sim.dt
+    alpha, beta = sc.consensus.alpha, sc.consensus.beta
+    lines = ["", f"event rule (16)-(17): {tr.rule}, hold {tr.hold}"
+             + (f" (horizon {tr.horizon:g} s)" if tr.hold == "linear" else "")
+             + f", own state in (35): {sc.consensus.own_state}"]
+    if tr.rule == "literal":
+        lines.append("  no floor: once the formation has converged the threshold of (17) vanishes and nothing "
+                     "bounds the inter-event time away from one tick")
+    else:
+        rate = m_norm * (2 * alpha * sc.robot_model.v_max + beta * sc.consensus.u_max)
+        tau = tr.floor / rate if rate > 0 else math.inf
+        lines.append(f"  epsilon = {tr.floor:g}: own-state drift grows at most {rate:.4g}/s "
+                     f"(||M|| (2 alpha v_max + beta u_max)), so at least {tau * 1e3:.3g} ms between events "
+                     f"{'(below one tick of ' + format(dt * 1e3, 'g') + ' ms: no guarantee beyond the tick)' if tau < dt else ''}".rstrip())
+        lines.append("  the leader's term of (17) has no bound: v_0 of (32) jumps with the estimate")
+    if tr.rule == "dynamic":
+        step = dt * (tr.decay + 1.0 / tr.theta)
+        lines.append(f"  dynamic (Girard 2015): theta = {tr.theta:g} s, lambda = {tr.decay:g} 1/s, eta0 = {tr.eta0:g}; "
+                     f"never fires before the floor rule would")
+        lines.append(f"  [{'holds' if step <= 1 else 'FAILS':>9}] dt (lambda + 1/theta) <= 1 (eta >= 0 in discrete time): "
+                     f"{step:.4g}")
+    if tr.min_interval > 0:
+        lines.append(f"  trigger.min_interval = {tr.min_interval:g} s is a floor on every inter-event time")
+    return lines
+
+
 def format_report(sc: Scenario, rep: GainReport) -> str:
     np.set_printoptions(precision=4, suppress=True)
     mark = {True: "holds", False: "FAILS", None: "undefined"}
@@ -111,5 +153,6 @@ def format_report(sc: Scenario, rep: GainReport) -> str:
     if rep.k1 == 0:
         lines += ["", "Theorem 1 cannot be applied as written (k_1 = 0); stability here rests on the",
                   "beta condition and the closed-loop eigenvalues, and Zeno-freedom on the observed",
-                  "inter-event times (see `qbot sim`: fre_i) and trigger.min_interval."]
+                  "inter-event times (`qbot check-gains --measure`, `qbot sim --json`) and trigger.min_interval."]
+    lines += trigger_report(sc, rep.m_norm)
     return "\n".join(lines)

@@ -12,13 +12,16 @@ One tick::
     reading o_r         -> particle filter -> p_s                          (11)-(14)
     p_s, neighbours'    -> p'_s                                              (15)
     p'_s                -> virtual leader x_0, v_0                         (32), (8)
-    drift since t_s     -> g_i; broadcast x_i, v_i, p_s when g_i > 0      (16), (17)
-    last broadcasts     -> u_i                                               (35)
+    drift since t_s     -> g_i; broadcast x_i, v_i, p_s when it fires     (16), (17)
+    own state, last broadcasts of the neighbours -> u_i                      (35)
     u_i                 -> F, tau -> tau_l, tau_r                      (5), (6), (7)
 
 Algorithm 1 computes the control "if g_i <= 0" while Remark 2 says it is updated when
 g_i > 0; both agree with (35) evaluated on the last broadcast states, which is what
-:meth:`step` does every tick (u_i then changes only at events of i or of its neighbours).
+:meth:`step` does every tick with ``consensus.own_state: broadcast`` and ``trigger.hold: zero``
+(u_i then changes only at events of i or of its neighbours). The defaults take the robot's
+own state now and move the neighbours' broadcast positions on with their velocities, so u_i
+is evaluated every tick (docs/design.md section 4).
 """
 
 from __future__ import annotations
@@ -101,6 +104,9 @@ class RobotCore:
                                  SignalModel.from_config(scenario.field), rng)
         self.estimator = make_estimator(scenario.estimator, scenario.robot_model)
         self.trigger = EventTrigger(scenario.trigger, self.alpha, self.beta)
+        self._hold_linear = scenario.trigger.hold == "linear"
+        self._horizon = scenario.trigger.horizon
+        self._own_current = scenario.consensus.own_state == "current"
         self.leader: VirtualLeader | None = None
         self.neighbours = NeighbourTable(scenario.radio.neighbour_timeout)
         # last broadcast (t_s^i): own state, the leader as used then, y_i and z_i
@@ -205,15 +211,17 @@ class RobotCore:
         lx = self.leader.x if self.leader is not None else np.zeros(2)
         lv = self.leader.v if self.leader is not None else np.zeros(2)
         self.m_norm = self._m_norm(x_i, linked)  #: ||M|| of (17) on this tick
+        # the drift of (17) from what the neighbours believe: the state at t_s, held or moved on
+        x_ref, l_ref = self._own_reference(t)
         fire = self.trigger.decide(
             t, self.m_norm,
-            self.x_hat - x_i, self.v_hat - v_i, a_i0,
-            self.leader_hat[0] - lx, self.leader_hat[1] - lv, self.y, self.z, inp.may_broadcast)
+            x_ref - x_i, self.v_hat - v_i, a_i0,
+            l_ref - lx, self.leader_hat[1] - lv, self.y, self.z, inp.may_broadcast)
         broadcast = None
         if fire:
             self.x_hat, self.v_hat = x_i.copy(), v_i.copy()
             self.leader_hat = (lx.copy(), lv.copy())
-            self.y, self.z = self._formation_errors(linked)
+            self.y, self.z = self._formation_errors(linked, t)
             share = p_s if self.sc.fusion.share == "own" else fused
             broadcast = StateMessage(self.id, t, (float(x_i[0]), float(x_i[1])),
                                      (float(v_i[0]), float(v_i[1])),
@@ -224,8 +232,12 @@ class RobotCore:
 
         if self.timer is not None:
             self.timer.mark("trigger")
-        if self._u_dirty:  # (35) on the last broadcast states
-            y, z = (self.y, self.z) if fire else self._formation_errors(linked)
+        if self._own_current:  # (35) with the robot's (and its leader's) state now, every tick
+            y, z = self._formation_errors(linked, t, (x_i, v_i, lx, lv))
+            self.u = consensus_control(y, z, self.alpha, self.beta, self.sc.consensus.u_max)
+            self._u_dirty = False
+        elif self._u_dirty or self._hold_linear:  # (35) on the last broadcast states
+            y, z = (self.y, self.z) if fire else self._formation_errors(linked, t)
             self.u = consensus_control(y, z, self.alpha, self.beta, self.sc.consensus.u_max)
             self._u_dirty = False
 
@@ -264,9 +276,30 @@ class RobotCore:
         tl, tr, _, _ = self.torques((0.0, 0.0), self.state)
         return tl, tr
 
-    def _formation_errors(self, linked: list[NeighbourEntry]):
-        nb = [(n.msg.position, n.msg.velocity, self.offsets[n.sender], 1.0) for n in linked]
-        leader = None
-        if self.informed:
-            leader = (self.leader_hat[0], self.leader_hat[1], self.sc.leader.offset, 1.0)
-        return formation_errors(self.x_hat, self.v_hat, self.offset, nb, leader)
+    def _own_reference(self, t: float):
+        """Own position and the leader's as the neighbours take them from the last broadcast:
+        held (``trigger.hold: zero``), or moved on with the broadcast velocities for at most
+        ``trigger.horizon`` (``linear``)."""
+        if not self._hold_linear or self.trigger.last_event is None:
+            return self.x_hat, self.leader_hat[0]
+        h = min(t - self.trigger.last_event, self._horizon)
+        return self.x_hat + self.v_hat * h, self.leader_hat[0] + self.leader_hat[1] * h
+
+    def _formation_errors(self, linked: list[NeighbourEntry], t: float, now=None):
+        """y_i, z_i of (35) on the neighbours' last states (moved on with ``trigger.hold:
+        linear``) and the robot's own: its last broadcast one, or ``now`` = (x_i, v_i, x_0, v_0)."""
+        if self._hold_linear:
+            nb = []
+            for n in linked:
+                h = min(t - n.state_received, self._horizon)
+                (px, py), vel = n.msg.position, n.msg.velocity
+                nb.append(((px + vel[0] * h, py + vel[1] * h), vel, self.offsets[n.sender], 1.0))
+        else:
+            nb = [(n.msg.position, n.msg.velocity, self.offsets[n.sender], 1.0) for n in linked]
+        if now is None:
+            x_own, v_own = self._own_reference(t)[0], self.v_hat
+            lead = (self._own_reference(t)[1], self.leader_hat[1])
+        else:
+            x_own, v_own, lead = now[0], now[1], (now[2], now[3])
+        leader = (lead[0], lead[1], self.sc.leader.offset, 1.0) if self.informed else None
+        return formation_errors(x_own, v_own, self.offset, nb, leader)

@@ -17,6 +17,7 @@ Pure computation, no I/O, no clock of its own: every method that needs the time 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 from qbot_runtime.comm.packets import StateMessage
@@ -31,12 +32,17 @@ class NeighbourEntry:
 
     sender: int
     msg: StateMessage  #: newest message (by sequence number)
-    received: float  #: receive time of ``msg``, s
+    received: float  #: receive time of ``msg`` or of a duplicate of it, s (expiry counts from it)
     packets: int = 1  #: packets received, duplicates and late ones included
     lost: int = 0  #: packets missing from the sequence
     duplicates: int = 0
     late: int = 0  #: packets that arrived after a newer one
     resyncs: int = 0  #: newer states after a sequence jump of 128 or more (a long silence)
+    state_received: float = math.nan  #: receive time of ``msg`` itself (a duplicate leaves it), s
+
+    def __post_init__(self):
+        if math.isnan(self.state_received):
+            self.state_received = self.received
 
     def age(self, now: float) -> float:
         """Seconds since ``msg`` arrived."""
@@ -91,10 +97,10 @@ class NeighbourTable:
             # a newer state whose sequence number jumped 128 or more: the sender was out of
             # earshot for a long run of packets; take it (the losses cannot be counted)
             entry.resyncs += 1
-            entry.msg, entry.received = msg, now
+            entry.msg, entry.received, entry.state_received = msg, now, now
         else:
             entry.lost += step - 1
-            entry.msg, entry.received = msg, now
+            entry.msg, entry.received, entry.state_received = msg, now, now
         return entry
 
     def expire(self, now: float) -> list[int]:

@@ -17,7 +17,12 @@ reading we chose as the default:
 ``leader.step_reading``     ``per_sample``: x0 <- x0 + lambda (p - x0) each sample of (32)
 ``leader.informed``         which robots host/hear the virtual leader (a_i0 = 1)
 ``radio.range``             a_ij = 1 while the robots are within 5 m (time-varying graph)
-``trigger.rule``            ``literal`` (17) or ``floor`` (17) minus a constant epsilon
+``trigger.rule``            ``dynamic``: (17) minus a constant epsilon, with Girard's internal
+                            variable; ``floor`` without it; ``literal`` (17) as printed
+``trigger.hold``            ``linear``: a broadcast position moves on with its broadcast velocity
+                            until the next one; ``zero``: it stays put, as printed
+``consensus.own_state``     ``current``: (35) takes the robot's own state (and its leader's) now;
+                            ``broadcast``: as at its last event t_s^i, as printed
 ``trigger.min_interval``    a minimum inter-event time (0 = none)
 ``robots[].position``       initial hand positions (the paper gives none)
 ==========================  ===========================================================
@@ -189,13 +194,19 @@ class ConsensusSection:
     alpha: float = key(17.0, "alpha (Table 2)", (positive, "must be > 0"))
     beta: float = key(22.0, "beta (Table 2)", (positive, "must be > 0"))
     u_max: float = key(50.0, "|u_i| saturation, m/s^2 (keeps commands finite and bounded)", (positive, "must be > 0"))
+    own_state: Literal["current", "broadcast"] = key("current", "the robot's own state in (35): 'current' (its hand state and its leader's now: they need no radio), or 'broadcast' (as at its last event t_s^i, as printed)")
 
 
 @dataclass(frozen=True)
 class TriggerSection:
     gamma: float = key(0.1, "gamma of (17) (Table 2)", (positive, "must be > 0"))
-    rule: Literal["literal", "floor"] = key("floor", "'literal': (17) as written; 'floor': (17) minus a constant epsilon")
-    floor: float = key(1.0, "epsilon subtracted from g_i with rule 'floor'", (non_negative, "must be >= 0"))
+    rule: Literal["literal", "floor", "dynamic"] = key("dynamic", "'literal': (17) as written; 'floor': (17) minus a constant epsilon; 'dynamic': the floor rule with Girard's internal variable eta (fire when theta g_i > eta)")
+    floor: float = key(1.0, "epsilon subtracted from g_i with rules 'floor' and 'dynamic'", (non_negative, "must be >= 0"))
+    theta: float = key(0.01, "theta of rule 'dynamic', s: fire when theta g_i > eta (the larger, the nearer the floor rule)", (positive, "must be > 0"))
+    decay: float = key(1.0, "lambda of rule 'dynamic', 1/s: eta' = -lambda eta - g_i", (positive, "must be > 0"))
+    eta0: float = key(0.0, "eta at t = 0 of rule 'dynamic'", (non_negative, "must be >= 0"))
+    hold: Literal["linear", "zero"] = key("linear", "what a broadcast state means until the next: 'linear' (the position moves on with the broadcast velocity, x_j + v_j (t - t_received), in (35) and in the drift e_x of (17)), or 'zero' (held, as printed)")
+    horizon: float = key(0.5, "with hold 'linear', a broadcast position is moved on for at most this long after it was sent or received, s (a silent neighbour is not extrapolated for ever)", (positive, "must be > 0"))
     min_interval: float = key(0.0, "minimum time between two events of a robot, s (0 = none)", (non_negative, "must be >= 0"))
     heartbeat: float = key(0.0, "broadcast at least this often, s, so neighbours do not time out (0 = never)", (non_negative, "must be >= 0"))
     m_norm: float | None = key(None, "||M|| of (17); null = computed each tick from the robot's view of the graph")

@@ -1,7 +1,7 @@
 """The ``qbot`` command line.
 
     qbot sim CONFIG [--runs N] [--seed S] [--jobs J] [--set key=value ...] [--json PATH] [--plot DIR] [--log DIR]
-    qbot check-gains CONFIG [--set key=value ...]
+    qbot check-gains CONFIG [--set key=value ...] [--measure [--seed S]]
     qbot config-keys
     qbot emulate CONFIG --out DIR [--base kobuki|create] [--natnet-version 4.1] [--duration S]
     qbot preflight ROBOT_CONFIG [--json PATH]
@@ -102,6 +102,10 @@ def _parser() -> argparse.ArgumentParser:
     g = sub.add_parser("check-gains", help="Theorem 1's conditions and the closed-loop eigenvalues")
     g.add_argument("config", help="scenario YAML whose consensus and trigger gains are checked")
     g.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE", help=SET_HELP)
+    g.add_argument("--measure", action="store_true",
+                   help="also run the scenario once (its sim.seed, or --seed) and print each robot's measured "
+                        "inter-event times (default: the stated bounds only)")
+    g.add_argument("--seed", type=int, default=None, help="seed of the --measure run (default: sim.seed)")
 
     sub.add_parser("config-keys", help="every configuration key with its default and meaning")
 
@@ -360,7 +364,27 @@ def cmd_check_gains(args) -> int:
 
     sc = load_scenario(args.config, args.overrides)
     print(format_report(sc, check_gains(sc)))
+    if args.measure:
+        print("\n".join(measured_intervals(sc, args.seed)))
     return 0
+
+
+def measured_intervals(sc: Scenario, seed: int | None = None) -> list[str]:
+    """One seeded run of the scenario: each robot's inter-event times and fre_i (36)."""
+    from qbot_runtime.algorithm.metrics import interval_stats
+    from qbot_runtime.registry import resolve
+
+    seed = sc.sim.seed if seed is None else seed
+    res = resolve("sim.run_once")(sc, seed)
+    lines = ["", f"measured in one run (seed {seed}, {sc.sim.duration:g} s): inter-event times, ms"]
+    for rid, t, fre in zip(res.ids, res.event_t, res.fre):
+        st = interval_stats([t])
+        if not st["count"]:
+            lines.append(f"  robot {rid}: fewer than two events")
+            continue
+        lines.append(f"  robot {rid}: min {st['min'] * 1e3:.3g}  p10 {st['p10'] * 1e3:.3g}  median {st['median'] * 1e3:.3g}"
+                     f"  p90 {st['p90'] * 1e3:.3g}  max {st['max'] * 1e3:.4g}  (cv {st['cv']:.2f}, fre_i {fre:.2f} %)")
+    return lines
 
 
 def cmd_config_keys(_args) -> int:

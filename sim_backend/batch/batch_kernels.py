@@ -50,17 +50,18 @@ _jit = numba.njit(cache=True, fastmath=False, nogil=True)
 P_DT, P_L, P_MASS, P_J, P_WR, P_AXLE, P_JW, P_VMAX, P_OMAX, P_TMAX = range(10)
 P_ALPHA, P_BETA, P_GAMMA, P_FLOOR, P_MIN_INT, P_HEART, P_UMAX = range(10, 17)
 P_GAIN, P_LVMAX, P_RANGE, P_TIMEOUT = range(17, 21)
-N_PARAMS = 21
+P_DYNAMIC, P_THETA, P_DECAY, P_LINEAR, P_HORIZON, P_OWN_NOW = range(21, 27)
+N_PARAMS = 27
 
 # -- the bundles the kernels take (named, so two arrays of one type cannot be swapped) -----------
 #: what every robot of the scenario is configured with
 Team = namedtuple("Team", "prm order offsets informed leader_offset include_self share_own")
 #: what each robot knows of the others, (receiver, sender) pairs
-Tables = namedtuple("Tables", "have rpos rvel rest rseq rtime lost received counts linked m_linked "
+Tables = namedtuple("Tables", "have rpos rvel rest rseq rtime rstate_t lost received counts linked m_linked "
                               "view_changed view_adj budget moved")
 #: the robots' own state, one row per robot
 Robots = namedtuple("Robots", "body tau state hand hvel p_s fused leader_init lx lv u_linked xhat vhat lhx "
-                              "lhv yz u dirty started last_event events g seq fire sendable m_norm")
+                              "lhv yz u dirty started last_event events g seq fire sendable m_norm eta eta_t")
 #: packets as the receivers decode them: this tick's broadcasts, or the ones due for delivery
 Packets = namedtuple("Packets", "mask pos vel est seq")
 
@@ -233,6 +234,7 @@ def receive(now, inbox, tab, rob, track, timeout, rng):
             rest[r, s, 1] = m_est[s, 1]
             rseq[r, s] = m_seq[s]
             rtime[r, s] = now
+            tab.rstate_t[r, s] = now  # the state's own receive time (a duplicate refreshes rtime only)
             dirty[r] = True
             if track and m_linked[r, s] and moved[r] >= budget[r]:
                 if _evaluate_view(r, m_linked, rpos, view_adj, rng, budget, members):
@@ -456,29 +458,36 @@ def relate(team, tab, rob, track):
 
 # -- trigger, consensus, torques, dynamics --------------------------------------------------------
 @numba.njit(inline="always")
-def _formation(i, linked, rpos, rvel, order, offsets, informed, xhat, vhat, lhx, lhv,
-               leader_offset, out):
-    """y_i, z_i of consensus.formation_errors from the last broadcast states (neighbours by id,
-    then the leader)."""
+def _formation(i, t, linked, rpos, rvel, rstate_t, linear, horizon, order, offsets, informed,
+               x0, x1, v0, v1, l0, l1, m0, m1, leader_offset, out):
+    """y_i, z_i of consensus.formation_errors (neighbours by id, then the leader): the
+    neighbours' last states (moved on for min(t - received, horizon) when ``linear``), the
+    robot's own (x0, x1, v0, v1) and its leader's (l0, l1, m0, m1) as the caller takes them."""
     y0 = 0.0
     y1 = 0.0
     z0 = 0.0
     z1 = 0.0
-    ox = xhat[i, 0] - offsets[i, 0]
-    oy = xhat[i, 1] - offsets[i, 1]
+    ox = x0 - offsets[i, 0]
+    oy = x1 - offsets[i, 1]
     n = linked.shape[0]
     for jj in range(n):
         j = order[jj]
         if linked[i, j]:
-            y0 += 1.0 * ((rpos[i, j, 0] - offsets[j, 0]) - ox)
-            y1 += 1.0 * ((rpos[i, j, 1] - offsets[j, 1]) - oy)
-            z0 += 1.0 * (rvel[i, j, 0] - vhat[i, 0])
-            z1 += 1.0 * (rvel[i, j, 1] - vhat[i, 1])
+            p0 = rpos[i, j, 0]
+            p1 = rpos[i, j, 1]
+            if linear:
+                h = min(t - rstate_t[i, j], horizon)
+                p0 = p0 + rvel[i, j, 0] * h
+                p1 = p1 + rvel[i, j, 1] * h
+            y0 += 1.0 * ((p0 - offsets[j, 0]) - ox)
+            y1 += 1.0 * ((p1 - offsets[j, 1]) - oy)
+            z0 += 1.0 * (rvel[i, j, 0] - v0)
+            z1 += 1.0 * (rvel[i, j, 1] - v1)
     if informed[i]:
-        y0 += 1.0 * ((lhx[i, 0] - leader_offset[0]) - ox)
-        y1 += 1.0 * ((lhx[i, 1] - leader_offset[1]) - oy)
-        z0 += 1.0 * (lhv[i, 0] - vhat[i, 0])
-        z1 += 1.0 * (lhv[i, 1] - vhat[i, 1])
+        y0 += 1.0 * ((l0 - leader_offset[0]) - ox)
+        y1 += 1.0 * ((l1 - leader_offset[1]) - oy)
+        z0 += 1.0 * (m0 - v0)
+        z1 += 1.0 * (m1 - v1)
     out[0] = y0
     out[1] = y1
     out[2] = z0
@@ -500,6 +509,7 @@ def act(t, team, tab, rob, out):
     m_norm, hand, hvel, state, p_s, fused = rob.m_norm, rob.hand, rob.hvel, rob.state, rob.p_s, rob.fused
     lx, lv, xhat, vhat, lhx, lhv, yz, u = rob.lx, rob.lv, rob.xhat, rob.vhat, rob.lhx, rob.lhv, rob.yz, rob.u
     dirty, started, last_event, events, g, seq = rob.dirty, rob.started, rob.last_event, rob.events, rob.g, rob.seq
+    eta, eta_t = rob.eta, rob.eta_t
     fire, sendable, body, tau = rob.fire, rob.sendable, rob.body, rob.tau
     m_pos, m_vel, m_est, m_seq, tx_mask = out.pos, out.vel, out.est, out.seq, out.mask
     n = hand.shape[0]
@@ -513,6 +523,13 @@ def act(t, team, tab, rob, out):
     beta = prm[P_BETA]
     gamma = prm[P_GAMMA]
     floor = prm[P_FLOOR]
+    dynamic = prm[P_DYNAMIC] != 0.0
+    linear = prm[P_LINEAR] != 0.0
+    horizon = prm[P_HORIZON]
+    own_current = prm[P_OWN_NOW] != 0.0
+    rstate_t = tab.rstate_t
+    theta = prm[P_THETA]
+    decay = prm[P_DECAY]
     rng = prm[P_RANGE]
     rng2 = rng * rng
     tmp = np.empty(4)
@@ -525,30 +542,47 @@ def act(t, team, tab, rob, out):
         lx1 = lx[i, 1] if informed[i] else 0.0
         lv0 = lv[i, 0] if informed[i] else 0.0
         lv1 = lv[i, 1] if informed[i] else 0.0
-        # (17): drift of the own state since t_s, of the leader's, against the threshold
-        ex0 = xhat[i, 0] - xi0
-        ex1 = xhat[i, 1] - xi1
+        # (17): drift of the own state since t_s, of the leader's, against the threshold; the
+        # states at t_s as the neighbours take them (moved on with hold 'linear', as RobotCore)
+        rx0 = xhat[i, 0]
+        rx1 = xhat[i, 1]
+        rl0 = lhx[i, 0]
+        rl1 = lhx[i, 1]
+        if linear and started[i]:
+            h = min(t - last_event[i], horizon)
+            rx0 = xhat[i, 0] + vhat[i, 0] * h
+            rx1 = xhat[i, 1] + vhat[i, 1] * h
+            rl0 = lhx[i, 0] + lhv[i, 0] * h
+            rl1 = lhx[i, 1] + lhv[i, 1] * h
+        ex0 = rx0 - xi0
+        ex1 = rx1 - xi1
         ev0 = vhat[i, 0] - vi0
         ev1 = vhat[i, 1] - vi1
         drift = m_norm[i] * math.hypot(alpha * ex0 + beta * ev0, alpha * ex1 + beta * ev1)
         if informed[i]:
-            e0 = lhx[i, 0] - lx0
-            e1 = lhx[i, 1] - lx1
+            e0 = rl0 - lx0
+            e1 = rl1 - lx1
             f0 = lhv[i, 0] - lv0
             f1 = lhv[i, 1] - lv1
             drift += 1.0 * math.hypot(alpha * e0 + beta * f0, alpha * e1 + beta * f1)
         threshold = gamma * (alpha * math.hypot(yz[i, 0], yz[i, 1]) + beta * math.hypot(yz[i, 2], yz[i, 3]))
         gi = drift - threshold - floor
         g[i] = gi
-        # (16)
+        # (16), the dynamic rule firing when theta g_i > eta
+        cond = theta * gi > eta[i] if dynamic else gi > 0.0
+        h = t - eta_t[i] if started[i] else 0.0  # as EventTrigger: the time since the last sample
+        eta_t[i] = t
         if not started[i]:
             f = True  # the first tick announces the robot
             started[i] = True
         else:
             since = t - last_event[i]
-            f = (gi > 0.0 and since >= prm[P_MIN_INT] - 1e-12) or (
+            f = (cond and since >= prm[P_MIN_INT] - 1e-12) or (
                 prm[P_HEART] > 0.0 and since >= prm[P_HEART] - 1e-12)
         fire[i] = f
+        if dynamic:  # eta' = -lambda eta - g_i, g_i after the decision (an event zeroes the drift)
+            g_after = -threshold - floor if f else gi
+            eta[i] = max(0.0, eta[i] - h * (decay * eta[i] + g_after))
         sendable[i] = False
         if f:
             last_event[i] = t
@@ -561,8 +595,9 @@ def act(t, team, tab, rob, out):
             lhx[i, 1] = lx1
             lhv[i, 0] = lv0
             lhv[i, 1] = lv1
-            _formation(i, linked, rpos, rvel, order, offsets, informed, xhat, vhat, lhx, lhv,
-                       leader_offset, tmp)
+            # at t_s the references are the states just stored (h = 0)
+            _formation(i, t, linked, rpos, rvel, rstate_t, linear, horizon, order, offsets, informed,
+                       xi0, xi1, vi0, vi1, lx0, lx1, lv0, lv1, leader_offset, tmp)
             yz[i, 0] = tmp[0]
             yz[i, 1] = tmp[1]
             yz[i, 2] = tmp[2]
@@ -588,19 +623,31 @@ def act(t, team, tab, rob, out):
             sendable[i] = ok
             seq[i] = (seq[i] + 1) & 0xFF
             dirty[i] = True
-        if dirty[i]:  # (35) on the last broadcast states
-            if f:
-                y0 = yz[i, 0]
-                y1 = yz[i, 1]
-                z0 = yz[i, 2]
-                z1 = yz[i, 3]
-            else:
-                _formation(i, linked, rpos, rvel, order, offsets, informed, xhat, vhat, lhx, lhv,
+        if own_current:  # (35) with the robot's (and its leader's) state now, every tick
+            _formation(i, t, linked, rpos, rvel, rstate_t, linear, horizon, order, offsets, informed,
+                       xi0, xi1, vi0, vi1, lx0, lx1, lv0, lv1, leader_offset, tmp)
+        elif (dirty[i] or linear) and not f:  # (35) on the last broadcast states
+            if linear:
+                h = min(t - last_event[i], horizon)
+                _formation(i, t, linked, rpos, rvel, rstate_t, linear, horizon, order, offsets, informed,
+                           xhat[i, 0] + vhat[i, 0] * h, xhat[i, 1] + vhat[i, 1] * h, vhat[i, 0], vhat[i, 1],
+                           lhx[i, 0] + lhv[i, 0] * h, lhx[i, 1] + lhv[i, 1] * h, lhv[i, 0], lhv[i, 1],
                            leader_offset, tmp)
+            else:
+                _formation(i, t, linked, rpos, rvel, rstate_t, linear, horizon, order, offsets, informed,
+                           xhat[i, 0], xhat[i, 1], vhat[i, 0], vhat[i, 1],
+                           lhx[i, 0], lhx[i, 1], lhv[i, 0], lhv[i, 1], leader_offset, tmp)
+        if own_current or dirty[i] or linear:
+            if own_current or not f:
                 y0 = tmp[0]
                 y1 = tmp[1]
                 z0 = tmp[2]
                 z1 = tmp[3]
+            else:
+                y0 = yz[i, 0]
+                y1 = yz[i, 1]
+                z0 = yz[i, 2]
+                z1 = yz[i, 3]
             u0 = alpha * y0 + beta * z0
             u1 = alpha * y1 + beta * z1
             nrm = math.hypot(u0, u1)

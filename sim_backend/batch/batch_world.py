@@ -194,7 +194,12 @@ class BatchWorld:
         prm[K.P_VMAX], prm[K.P_OMAX], prm[K.P_TMAX] = m.v_max, m.omega_max, m.wheel_torque_max
         prm[K.P_ALPHA], prm[K.P_BETA] = sc.consensus.alpha, sc.consensus.beta
         prm[K.P_GAMMA] = sc.trigger.gamma
-        prm[K.P_FLOOR] = sc.trigger.floor if sc.trigger.rule == "floor" else 0.0
+        prm[K.P_FLOOR] = sc.trigger.floor if sc.trigger.rule in ("floor", "dynamic") else 0.0
+        prm[K.P_DYNAMIC] = 1.0 if sc.trigger.rule == "dynamic" else 0.0
+        prm[K.P_THETA], prm[K.P_DECAY] = sc.trigger.theta, sc.trigger.decay
+        prm[K.P_LINEAR] = 1.0 if sc.trigger.hold == "linear" else 0.0
+        prm[K.P_HORIZON] = sc.trigger.horizon
+        prm[K.P_OWN_NOW] = 1.0 if sc.consensus.own_state == "current" else 0.0
         prm[K.P_MIN_INT], prm[K.P_HEART] = sc.trigger.min_interval, sc.trigger.heartbeat
         prm[K.P_UMAX] = sc.consensus.u_max
         prm[K.P_GAIN] = sc.leader.step / self.dt if sc.leader.step_reading == "per_sample" else sc.leader.step
@@ -270,6 +275,7 @@ class BatchWorld:
         self.rest = np.zeros((n, n, 2))
         self.rseq = np.zeros((n, n), np.int64)
         self.rtime = np.zeros((n, n))
+        self.rstate_t = np.zeros((n, n))  # receive time of the stored state (not of duplicates)
         self.lost = np.zeros((n, n), np.int64)
         self.linked = np.zeros((n, n), bool)
         self.table_counts = np.zeros(3, np.int64)  #: expired, duplicates, resyncs
@@ -288,6 +294,8 @@ class BatchWorld:
         self.dirty = np.ones(n, bool)
         self.started = np.zeros(n, bool)
         self.last_event = np.zeros(n)
+        self.eta = np.full(n, float(sc.trigger.eta0))  # the dynamic rule's internal variable
+        self.eta_t = np.zeros(n)  # and the time it was last advanced
         self.events = np.zeros(n, np.int64)
         self.samples = 0
         self.g = np.zeros(n)
@@ -333,7 +341,7 @@ class BatchWorld:
                             leader_offset=self.leader_offset, include_self=self.include_self,
                             share_own=self.share_own)
         self._tables = K.Tables(have=self.have, rpos=self.rpos, rvel=self.rvel, rest=self.rest, rseq=self.rseq,
-                                rtime=self.rtime, lost=self.lost, received=self.radio_received,
+                                rtime=self.rtime, rstate_t=self.rstate_t, lost=self.lost, received=self.radio_received,
                                 counts=self.table_counts, linked=self.linked, m_linked=self.m_linked,
                                 view_changed=self.view_changed, view_adj=self.view_adj, budget=self.view_budget,
                                 moved=self.view_moved)
@@ -343,7 +351,7 @@ class BatchWorld:
                                 xhat=self.xhat, vhat=self.vhat, lhx=self.lhx, lhv=self.lhv, yz=self.yz, u=self.u,
                                 dirty=self.dirty, started=self.started, last_event=self.last_event,
                                 events=self.events, g=self.g, seq=self.seq, fire=self.fired,
-                                sendable=self.sendable, m_norm=self.m_norm)
+                                sendable=self.sendable, m_norm=self.m_norm, eta=self.eta, eta_t=self.eta_t)
         self._out = K.Packets(mask=self.tx_mask, pos=self.m_pos, vel=self.m_vel, est=self.m_est, seq=self.m_seq)
         self._inbox = [K.Packets(mask=self.pend_mask[d], pos=self.pend_pos[d], vel=self.pend_vel[d],
                                  est=self.pend_est[d], seq=self.pend_seq[d]) for d in range(D)]
