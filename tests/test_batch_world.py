@@ -39,6 +39,8 @@ def _compare_ticks(sc, seed, ticks, tol=1e-6, out=None):
         for ref, got in pairs:
             worst = max(worst, float(np.max(np.abs(ref - got))))
         assert worst <= tol, f"tick {k}: max difference {worst}"
+        # each cloud's spread (what the fusion weighs by): the same sums, so the same bits
+        assert [nd.core.pf.spread for nd in w.nodes] == b.spread.tolist(), f"tick {k}: spreads differ"
         # ||M|| of (17) on each robot's view: the same matrix, so the same bits
         m_world = [nd.core.m_norm for nd in w.nodes]
         assert m_world == b.m_norm.tolist(), f"tick {k}: ||M|| {m_world} against {b.m_norm.tolist()}"
@@ -93,7 +95,8 @@ def test_matches_world_with_the_dynamic_trigger():
 
 
 @pytest.mark.parametrize("variant", [
-    ("consensus.own_state=broadcast", "trigger.hold=zero", "trigger.rule=floor"),  # as printed
+    ("consensus.own_state=broadcast", "trigger.hold=zero", "trigger.rule=floor", "fusion.weights=equal"),  # as printed
+    ("fusion.share=fused", "fusion.min_spread=0.5"),
     ("consensus.own_state=broadcast", "trigger.hold=linear", "trigger.horizon=0.05"),
     ("consensus.own_state=current", "trigger.hold=zero", "trigger.rule=literal"),
 ])

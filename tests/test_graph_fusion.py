@@ -66,3 +66,41 @@ def test_components_and_a_team_that_starts_disconnected(capsys, tmp_path):
     assert "the team starts disconnected: 3 groups" in capsys.readouterr().out
     doc = json.loads(out.read_text())
     assert doc["connected_at_start"] is False and doc["start_groups"] == [[1], [2], [3]]
+
+
+def test_fusion_by_spread_is_inverse_variance_with_a_floor():
+    from qbot_runtime.algorithm.fusion import fuse_by_spread
+
+    # own (0, 0) spread 0.1; heard (1, 0) spread 0.2 and (0, 3) spread 1.0: weights 100, 25, 1
+    fused, spread = fuse_by_spread((0.0, 0.0), 0.1, [((1.0, 0.0), 0.2), ((0.0, 3.0), 1.0)], True, 0.05)
+    np.testing.assert_allclose(fused, [25.0 / 126.0, 3.0 / 126.0])
+    assert spread == pytest.approx(126.0 ** -0.5)
+    # a collapsed cloud counts as min_spread: weights 400 (0.05) and 100, not 1e6 and 100
+    fused, _ = fuse_by_spread((0.0, 0.0), 0.001, [((1.0, 0.0), 0.1)], True, 0.05)
+    np.testing.assert_allclose(fused, [100.0 / 500.0, 0.0])
+    # without the own estimate, or alone
+    fused, _ = fuse_by_spread((9.0, 9.0), 0.1, [((1.0, 0.0), 0.2), ((3.0, 0.0), 0.2)], False, 0.05)
+    np.testing.assert_allclose(fused, [2.0, 0.0])
+    fused, spread = fuse_by_spread((9.0, 9.0), 0.1, [], False, 0.05)
+    assert fused.tolist() == [9.0, 9.0] and spread == pytest.approx(0.1)
+
+
+def test_fusion_by_spread_falls_back_to_15_when_a_spread_was_not_sent():
+    from qbot_runtime.algorithm.fusion import fuse_by_spread
+
+    fused, spread = fuse_by_spread((0.0, 0.0), 0.1, [((3.0, 0.0), None), ((0.0, 3.0), 0.2)], True, 0.05)
+    np.testing.assert_allclose(fused, [1.0, 1.0])
+    assert spread == 0.1
+
+
+def test_one_wrong_wide_filter_no_longer_drags_the_team():
+    """Three robots, one of whose clouds is 1.6 m off and 1.2 m wide (case 1, seed 1, measured):
+    (15) gives every robot a third of the error; the weights by spread almost none of it."""
+    from qbot_runtime.algorithm.fusion import fuse_by_spread
+
+    good1, good3, bad = ((15.05, 15.0), 0.3), ((15.0, 15.04), 0.15), ((16.6, 15.0), 1.2)
+    equal = fuse([good1[0], bad[0], good3[0]], [1, 1, 1])
+    weighted, _ = fuse_by_spread(bad[0], bad[1], [good1, good3], True, 0.05)
+    src = np.array([15.0, 15.0])
+    assert np.hypot(*(equal - src)) > 0.5
+    assert np.hypot(*(weighted - src)) < 0.1

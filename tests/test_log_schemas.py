@@ -148,7 +148,8 @@ def test_csv_and_parquet_columns_are_named_typed_and_never_empty(trial, tmp_path
     tick = pq.read_table(pq_res.files["/tick"]).to_pylist()
     assert all(r["utc"] == pytest.approx(SIM_SIGNING_START + r["t"], abs=1e-6) for r in tick[:100])
     heard = [json.loads(r["rx"]) for r in tick if r["rx"] != "[]"]
-    assert heard and len(heard[0][0]) == 10  # each packet: sender, time, x, y, vx, vy, px, py, events, seq
+    assert heard and len(heard[0][0]) == 11  # each packet: sender, time, x, y, vx, vy, px, py, events, seq, spread
+    assert all(p[10] > 0 for rx in heard for p in rx)  # the spread each sender sent
 
 
 def test_mavlogdump_and_mavutil_decode_the_exported_tlog_by_name(trial, tmp_path):

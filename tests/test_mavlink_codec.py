@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import math
 import os
@@ -73,15 +74,27 @@ def test_round_trip_signed_and_unsigned(dialect):
 
 def test_sizes_fit_one_zigbee_broadcast(dialect):
     signed, unsigned = codec(dialect), codec(dialect, key=None)
-    assert signed.payload_size == unsigned.payload_size == 25
-    assert len(unsigned.encode(state())) == unsigned.size == 37
-    assert len(signed.encode(state())) == signed.size == 50
+    # 25 bytes of the first dialect, then the extension uint16 spread
+    assert signed.payload_size == unsigned.payload_size == 27
+    wide = dataclasses.replace(state(), spread=12.345)  # 12345 mm: both bytes non-zero
+    assert len(unsigned.encode(wide)) == unsigned.size == 39
+    assert len(signed.encode(wide)) == signed.size == 52
     assert signed.size <= 84
+    # without a spread the extension is zero and cut: the frame of the first dialect
+    assert len(unsigned.encode(state())) == 37 and len(signed.encode(state())) == 50
     # MAVLink 2 cuts trailing zero bytes: events (the last byte on the wire) = 0
     short = signed.encode(state(events=256))
     assert len(short) == 49 and short[1] == 24
     assert codec(dialect, 2).decode(short).events == 0
     assert len(unsigned.encode(state(events=0))) == 36
+
+
+@pytest.mark.parametrize("spread,sent", [(None, None), (0.1234, 0.123), (0.0, 0.001), (1e-9, 0.001),
+                                          (70.0, 65.535), (float("nan"), None)])
+def test_spread_round_trip_saturates_and_zero_means_not_sent(dialect, spread, sent):
+    msg = dataclasses.replace(state(), spread=spread)
+    out = codec(dialect, 2).decode(codec(dialect).encode(msg))
+    assert out.spread == sent
 
 
 def test_wire_layout_by_hand(dialect):
@@ -635,7 +648,11 @@ def test_numpy_numbers_and_longer_payloads(dialect):
     assert codec(dialect, 2).decode(codec(dialect, 1).encode(msg)) == \
         StateMessage(1, 0.5, (1.25, 2.0), (0.5, 0.0), (3.0, 4.0), 3, 2)
     # a payload with one more byte (an extension field of a newer dialect) is read, extra ignored
-    frame = codec(dialect, 1, key=None).encode(state())
-    longer = frame[:1] + bytes([26]) + frame[2:35] + b"\x2a" + frame[35:]
+    frame = codec(dialect, 1, key=None).encode(dataclasses.replace(state(), spread=12.345))
+    assert frame[1] == 27
+    longer = frame[:1] + bytes([28]) + frame[2:37] + b"\x2a" + frame[37:]
     out = codec(dialect, 2, key=None).decode(_recrc(dialect, longer))
-    assert out == codec(dialect, 2, key=None).decode(frame)
+    assert out == codec(dialect, 2, key=None).decode(frame) and out.spread == 12.345
+    # and a frame of the first dialect (25 bytes, no spread) is read with the spread unknown
+    old = codec(dialect, 1, key=None).encode(state())
+    assert old[1] == 25 and codec(dialect, 2, key=None).decode(old).spread is None

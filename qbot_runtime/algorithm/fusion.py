@@ -4,9 +4,23 @@
 
 With a_ii = 0 the robot's own estimate would drop out; we include it (a_ii = 1) by default
 (``fusion.include_self``), the natural reading (docs/design.md section 4).
+
+With equal weights one filter that has gone wrong moves every robot's fused estimate by a
+third of its error (three robots), which is why the three LE_i of a run used to be one
+number. ``fusion.weights: spread`` (the default) weighs each estimate by what its filter
+knows: w_j = 1 / max(s_j, s_min)^2, s_j the spread of robot j's cloud (root of the trace of
+its covariance, sent in the packet), the inverse-variance weighting of independent estimates
+(the fusion step of a distributed Kalman or information filter; Bar-Shalom, Li, Kirubarajan,
+"Estimation with Applications to Tracking and Navigation", 2001, section 11.3's convex
+combination with scalar variances). The floor s_min keeps a collapsed cloud (spread of a few
+mm) from outweighing every other; a cloud that is confidently wrong is the filter's
+detector's to catch, not the fusion's. An estimate whose spread was not sent (a sender of
+the first dialect) makes the robot fall back to equal weights.
 """
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 
@@ -44,3 +58,24 @@ def fuse_all(estimates: np.ndarray, adjacency: np.ndarray, include_self: bool = 
     if include_self:
         np.fill_diagonal(a, 1.0)
     return a @ np.asarray(estimates, float) / a.sum(axis=1, keepdims=True)
+
+
+def fuse_by_spread(own, own_spread, heard, include_self: bool = True, min_spread: float = 0.05):
+    """(15) with inverse-variance weights: returns (p'_s, its spread sqrt(1 / sum w)).
+
+    ``heard`` holds (estimate, spread) pairs of the linked robots, in the order the batch
+    world adds them (by sender id); a spread of None anywhere gives (15) with equal weights
+    and the own spread. Sums in row order, as :func:`fuse`.
+    """
+    heard = list(heard)
+    rows = ([(tuple(own), own_spread)] if include_self or not heard else []) + [(tuple(e), s) for e, s in heard]
+    if any(s is None for _, s in rows):
+        return fuse([e for e, _ in rows], [1.0] * len(rows)), own_spread
+    sx = sy = total = 0.0
+    for (px, py), s in rows:
+        v = s if s > min_spread else min_spread
+        w = 1.0 / (v * v)
+        sx += w * px
+        sy += w * py
+        total += w
+    return np.array([sx / total, sy / total]), 1.0 / math.sqrt(total)

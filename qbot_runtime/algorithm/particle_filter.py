@@ -28,7 +28,8 @@ import math
 import numpy as np
 
 from qbot_runtime.config.scenario import ArenaSection, ParticleFilterSection
-from qbot_runtime.algorithm.pf_kernels import HAVE_NUMBA, gather, jitter, resample_systematic, update_in_place
+from qbot_runtime.algorithm.pf_kernels import (HAVE_NUMBA, cloud_spread, gather, jitter, resample_systematic,
+                                               spread_from_sums, update_in_place)
 from qbot_runtime.algorithm.resampling import RESAMPLERS
 from qbot_runtime.algorithm.signal_model import SignalModel, draw_noise
 
@@ -103,6 +104,8 @@ class ParticleFilter:
         self.log_w.fill(0.0)
         self.weights.fill(1.0 / self.n)
         self.estimate = self._p.mean(axis=1)
+        #: root of the trace of the cloud's weighted covariance after the last update, m
+        self.spread = cloud_spread(self._p, self.estimate)
 
     def update(self, x_robot, reading: float) -> bool:
         """Weigh the particles by one reading taken at ``x_robot``; False if skipped."""
@@ -128,14 +131,16 @@ class ParticleFilter:
         if sums is None or not (sums[0] > 0.0 and math.isfinite(sums[0])):
             self._reinitialise()
             return True
-        total, sq, ex, ey = sums
+        total, sq, ex, ey, er = sums
         self.weights *= 1.0 / total  # (13)
         self.updates += 1
         if total * total / sq < self.cfg.resample_threshold * self.n:  # ESS = S^2 / sum w^2
             self._resample_and_roughen()
             self.estimate = self._p.mean(axis=1)  # (14)
+            self.spread = cloud_spread(self._p, self.estimate)
         else:
             self.estimate = np.array([ex / total, ey / total])  # (14) in expectation
+            self.spread = spread_from_sums(total, ex, ey, er)
         return True
 
     def _resample_and_roughen(self) -> None:
@@ -157,13 +162,6 @@ class ParticleFilter:
         """The weights degenerated (all zero, NaN): start again from the uniform prior."""
         self.reinitialisations += 1
         self.reset()
-
-    @property
-    def spread(self) -> float:
-        """Root of the trace of the weighted covariance of the cloud, m."""
-        d = self.particles - self.estimate
-        return float(math.sqrt(max(0.0, self.weights @ np.einsum("ij,ij->i", d, d))))
-
 
 def paper_update(particles: np.ndarray, x_robot, reading: float, model: SignalModel, R: float,
                  rng: np.random.Generator, noise: str = "uniform"):

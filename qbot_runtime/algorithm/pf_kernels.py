@@ -69,10 +69,10 @@ if HAVE_NUMBA:
     def weigh_row(px, py, x, y, noise, scale, reading, offset, half_slope, min_d2, inv2r, log_w, weights):
         """(11), (12) in log space and the sums of (13), (14) for one filter, in place.
 
-        Returns (peak, S, Q, Ex, Ey): the peak of the accumulated log-weights (non-finite:
+        Returns (peak, S, Q, Ex, Ey, Er): the peak of the accumulated log-weights (non-finite:
         degenerate, nothing else is computed), and with ``log_w`` shifted to a maximum of 0
-        and ``weights`` = exp(log_w), the sums of w, w^2, w x and w y (four interleaved
-        partial sums each, added in a fixed order).
+        and ``weights`` = exp(log_w), the sums of w, w^2, w x, w y and w (x^2 + y^2) (four
+        interleaved partial sums each, added in a fixed order).
         """
         N = log_w.shape[0]
         for m in range(N):  # squared distance, (11), (12): one vectorised loop
@@ -100,18 +100,23 @@ if HAVE_NUMBA:
         for v in (p1, p2, p3):
             peak = v if (v > peak or v != v) else peak
         if not math.isfinite(peak):
-            return peak, 0.0, 0.0, 0.0, 0.0
+            return peak, 0.0, 0.0, 0.0, 0.0, 0.0
         for m in range(N):  # shift, exp: one vectorised loop
             v = log_w[m] - peak
             log_w[m] = v
             weights[m] = exp_weight(v)
         s0 = s1 = s2 = s3 = q0 = q1 = q2 = q3 = 0.0
         x0 = x1 = x2 = x3 = y0 = y1 = y2 = y3 = 0.0
+        r0 = r1 = r2 = r3 = 0.0
         for m in range(0, full, 4):
             w0 = weights[m]
             w1 = weights[m + 1]
             w2 = weights[m + 2]
             w3 = weights[m + 3]
+            r0 += w0 * (px[m] * px[m] + py[m] * py[m])
+            r1 += w1 * (px[m + 1] * px[m + 1] + py[m + 1] * py[m + 1])
+            r2 += w2 * (px[m + 2] * px[m + 2] + py[m + 2] * py[m + 2])
+            r3 += w3 * (px[m + 3] * px[m + 3] + py[m + 3] * py[m + 3])
             s0 += w0
             s1 += w1
             s2 += w2
@@ -134,7 +139,9 @@ if HAVE_NUMBA:
             q0 += w0 * w0
             x0 += w0 * px[m]
             y0 += w0 * py[m]
-        return peak, (s0 + s1) + (s2 + s3), (q0 + q1) + (q2 + q3), (x0 + x1) + (x2 + x3), (y0 + y1) + (y2 + y3)
+            r0 += w0 * (px[m] * px[m] + py[m] * py[m])
+        return (peak, (s0 + s1) + (s2 + s3), (q0 + q1) + (q2 + q3), (x0 + x1) + (x2 + x3), (y0 + y1) + (y2 + y3),
+                (r0 + r1) + (r2 + r3))
 
     @numba.njit(**_FUSED)
     def _update_row(px, py, x, y, noise, draw, fn, state, scale, reading, offset, half_slope, min_d2,
@@ -245,7 +252,8 @@ def _numpy_pass1(px, py, x, y, noise, reading, offset, half_slope, min_d2, inv2r
 
 def update_in_place(px, py, x, y, noise, reading, offset, half_slope, min_d2, R, log_w, weights, tmp,
                     use_numba: bool = True, scale: float = 1.0, draw=None):
-    """One weighting step in place; returns ``(S, Q, Ex, Ey)`` of the sums, or None if degenerate.
+    """One weighting step in place; returns ``(S, Q, Ex, Ey, Er)`` of the sums (Er = sum w (x^2 + y^2)),
+    or None if degenerate.
 
     The rand term of (11) is ``scale * noise``. With ``draw = (fn, state)`` (the addresses
     of :func:`qbot_runtime.algorithm.vmath.generator_addresses`) the compiled form first fills
@@ -256,11 +264,11 @@ def update_in_place(px, py, x, y, noise, reading, offset, half_slope, min_d2, R,
     inv2r = 0.5 / R
     if use_numba and HAVE_NUMBA:
         fn, state = draw if draw is not None else (0, 0)
-        peak, s, q, ex, ey = _update_row(px, py, x, y, noise, draw is not None, fn, state, scale, reading,
-                                         offset, half_slope, min_d2, inv2r, log_w, weights)
+        peak, s, q, ex, ey, er = _update_row(px, py, x, y, noise, draw is not None, fn, state, scale, reading,
+                                             offset, half_slope, min_d2, inv2r, log_w, weights)
         if not math.isfinite(peak):
             return None
-        return s, q, ex, ey
+        return s, q, ex, ey, er
     if draw is not None:
         raise ValueError("draw= needs the compiled form")
     if scale != 1.0:
@@ -270,7 +278,23 @@ def update_in_place(px, py, x, y, noise, reading, offset, half_slope, min_d2, R,
         return None
     log_w -= peak
     np.exp(log_w, out=weights)
-    return float(weights.sum()), float(weights @ weights), float(weights @ px), float(weights @ py)
+    return (float(weights.sum()), float(weights @ weights), float(weights @ px), float(weights @ py),
+            float(weights @ (px * px + py * py)))
+
+
+def spread_from_sums(s: float, ex: float, ey: float, er: float) -> float:
+    """Root of the trace of the weighted covariance from the sums of :func:`update_in_place`:
+    sqrt(Er / S - (Ex / S)^2 - (Ey / S)^2), at least 0."""
+    mx = ex / s
+    my = ey / s
+    return math.sqrt(max(0.0, er / s - mx * mx - my * my))
+
+
+def cloud_spread(p, estimate) -> float:
+    """The same of an equally weighted cloud ``p`` (2, N) about its mean ``estimate``."""
+    d0 = p[0] - estimate[0]
+    d1 = p[1] - estimate[1]
+    return math.sqrt(float(np.mean(d0 * d0 + d1 * d1)))
 
 
 def warm_up() -> None:

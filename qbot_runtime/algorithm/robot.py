@@ -33,7 +33,7 @@ import numpy as np
 
 from qbot_runtime.config.scenario import Scenario
 from qbot_runtime.algorithm.consensus import consensus_control, formation_errors
-from qbot_runtime.algorithm.fusion import fuse_robot
+from qbot_runtime.algorithm.fusion import fuse_by_spread, fuse_robot
 from qbot_runtime.algorithm.event_trigger import EventTrigger
 from qbot_runtime.algorithm.graph import leader_matrix, spectral_norm
 from qbot_runtime.algorithm.kinematics import force_torque, hand_position, hand_velocity, wheel_torques
@@ -197,7 +197,12 @@ class RobotCore:
             self._u_senders = senders
             self._u_dirty = True
         # (15) with a_ii = 1 (include_self) over the robots heard within range
-        fused = fuse_robot(p_s, [n.msg.estimate for n in linked], self.sc.fusion.include_self)
+        fc = self.sc.fusion
+        if fc.weights == "spread":
+            fused, fused_spread = fuse_by_spread(p_s, self.pf.spread, [(n.msg.estimate, n.msg.spread) for n in linked],
+                                                 fc.include_self, fc.min_spread)
+        else:
+            fused, fused_spread = fuse_robot(p_s, [n.msg.estimate for n in linked], fc.include_self), self.pf.spread
 
         if self.informed:
             if self.leader is None:  # x_0(0): where the formation puts the leader
@@ -222,11 +227,13 @@ class RobotCore:
             self.x_hat, self.v_hat = x_i.copy(), v_i.copy()
             self.leader_hat = (lx.copy(), lv.copy())
             self.y, self.z = self._formation_errors(linked, t)
-            share = p_s if self.sc.fusion.share == "own" else fused
+            own_share = self.sc.fusion.share == "own"
+            share = p_s if own_share else fused
             broadcast = StateMessage(self.id, t, (float(x_i[0]), float(x_i[1])),
                                      (float(v_i[0]), float(v_i[1])),
                                      (float(share[0]), float(share[1])),
-                                     self.trigger.events, self.seq)
+                                     self.trigger.events, self.seq,
+                                     float(self.pf.spread if own_share else fused_spread))
             self.seq = (self.seq + 1) & 0xFF
             self._u_dirty = True
 

@@ -29,8 +29,11 @@ One frame per radio datagram, little-endian::
     12+n   13    signature (only when flag 0x01): link id (1), timestamp (6, 10 us units since
                  2015-01-01 00:00 UTC), first 6 bytes of SHA-256(key + bytes 0 .. 18+n)
 
-A full payload is 25 bytes: 37 bytes on the wire unsigned, 50 signed, inside the 84-byte
-payload of one unfragmented Zigbee broadcast.
+A full payload is 27 bytes (25 of the first layout, then the extension field ``spread``, uint16
+mm, which is outside the CRC extra so frames of the first layout decode, with the spread
+unknown): 39 bytes on the wire unsigned, 52 signed, inside the 84-byte payload of one
+unfragmented Zigbee broadcast. MAVLink 2 cuts trailing zero bytes, so a frame without a
+spread is the first layout's 37 / 50 bytes.
 
 Generated code
 --------------
@@ -414,6 +417,13 @@ def _load_cached(xml: str, digest: str, root: str) -> ModuleType:
 
 
 # -- the codec ---------------------------------------------------------------------------------
+def encode_spread(spread) -> int:
+    """QBOT_STATE.spread: the cloud's spread in mm, 1..65535 (saturated), 0 when not known."""
+    if spread is None or not math.isfinite(spread):
+        return 0
+    return int(min(65535.0, max(1.0, round(float(spread) * 1000.0))))
+
+
 class MavlinkCodec:
     """Encode/decode :class:`StateMessage` as (signed) MAVLink 2 ``QBOT_STATE`` frames.
 
@@ -536,7 +546,7 @@ class MavlinkCodec:
 
     @property
     def size(self) -> int:
-        """Largest frame this codec writes: 37 bytes unsigned, 50 signed."""
+        """Largest frame this codec writes: 39 bytes unsigned, 52 signed."""
         return _HEADER_LEN + self._payload_len + _CRC_LEN + (_SIG_LEN if self.key is not None else 0)
 
     # -- timestamps ----------------------------------------------------------------------------
@@ -587,8 +597,9 @@ class MavlinkCodec:
         if not all(_INT16[0] <= v <= _INT16[1] for v in (vx, vy)):
             raise PacketError(f"velocity {msg.velocity} m/s does not fit int16 mm/s")
         t_ms = int(round(t * 1000.0)) & 0xFFFFFFFF
+        spread_mm = encode_spread(msg.spread)
         try:
-            m = self._msg_type(t_ms, x, y, vx, vy, px, py, int(msg.events) & 0xFF)
+            m = self._msg_type(t_ms, x, y, vx, vy, px, py, int(msg.events) & 0xFF, spread_mm)
             self._mav.seq = int(msg.seq) & 0xFF
             if self.key is not None:
                 # strictly increasing, and never behind the clock or anything accepted
@@ -730,7 +741,7 @@ class MavlinkCodec:
                 raise self._drop(MalformedPacket(f"non-finite state from system {sysid}"))
             msg = StateMessage(sysid, values["time_boot_ms"] / 1000.0, position,
                                (values["vx"] / 1000.0, values["vy"] / 1000.0), estimate,
-                               values["events"], seq)
+                               values["events"], seq, values["spread"] / 1000.0 if values["spread"] else None)
 
         # accepted: now the stream and the id's source may move on
         if stream is not None:

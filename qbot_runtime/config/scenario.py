@@ -14,6 +14,7 @@ reading we chose as the default:
 ``particle_filter.*``       ESS-triggered resampling with roughening; ``resample_threshold:
                             1.0`` and ``roughening: 0`` is the literal every-step filter
 ``fusion.include_self``     ``true``: (15) includes the robot's own estimate
+``fusion.weights``          ``spread``: (15) weighs each estimate by 1 / spread^2; ``equal`` as printed
 ``leader.step_reading``     ``per_sample``: x0 <- x0 + lambda (p - x0) each sample of (32)
 ``leader.informed``         which robots host/hear the virtual leader (a_i0 = 1)
 ``radio.range``             a_ij = 1 while the robots are within 5 m (time-varying graph)
@@ -178,6 +179,8 @@ class ParticleFilterSection:
 class FusionSection:
     include_self: bool = key(True, "include the robot's own estimate in (15) (a_ii = 1)")
     share: Literal["own", "fused"] = key("own", "estimate put in packets: own p_s of (14) as (15) reads, or fused p'_s as Algorithm 1 reads")
+    weights: Literal["spread", "equal"] = key("spread", "weights of (15): 'spread' (each estimate by the inverse square of its cloud's spread, sent in the packet: inverse-variance weighting), or 'equal' (a_ij = 1, as printed)")
+    min_spread: float = key(0.05, "with weights 'spread', a spread below this counts as this, m (a collapsed cloud does not outweigh every other)", (positive, "must be > 0"))
 
 
 @dataclass(frozen=True)

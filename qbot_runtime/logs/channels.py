@@ -59,12 +59,13 @@ from qbot_runtime.logs.trial_log import RawJSON
 
 
 def msg_fields(m: StateMessage) -> list:
-    return [m.sender, m.time, *m.position, *m.velocity, *m.estimate, m.events, m.seq]
+    return [m.sender, m.time, *m.position, *m.velocity, *m.estimate, m.events, m.seq, m.spread]
 
 
 def msg_from_fields(f) -> StateMessage:
     return StateMessage(int(f[0]), float(f[1]), (float(f[2]), float(f[3])), (float(f[4]), float(f[5])),
-                        (float(f[6]), float(f[7])), int(f[8]), int(f[9]))
+                        (float(f[6]), float(f[7])), int(f[8]), int(f[9]),
+                        float(f[10]) if len(f) > 10 and f[10] is not None else None)
 
 
 def tick_record(k: int, inp: TickInput, restart: bool = False, devices: dict | None = None) -> dict:
@@ -220,4 +221,4 @@ class RobotLogger:
 
 #: one /path pose, as schemas.poses_in_frame writes it (a test holds them equal)
 _POSE_JSON = '{"position":{"x":%r,"y":%r,"z":0.0},"orientation":{"x":0.0,"y":0.0,"z":0.0,"w":1.0}}'
-_MSG_KEYS = ("sender", "time", "x", "y", "vx", "vy", "px", "py", "events", "seq")
+_MSG_KEYS = ("sender", "time", "x", "y", "vx", "vy", "px", "py", "events", "seq", "spread")

@@ -28,14 +28,14 @@ def _num(description: str) -> dict:
     return {**NUM, "description": description}
 
 
-def _tuple(description: str, *titles: str, types: tuple | None = None) -> dict:
+def _tuple(description: str, *titles: str, types: tuple | None = None, min_items: int | None = None) -> dict:
     items = []
     for i, title in enumerate(titles):
         item = dict(types[i]) if types else dict(NUM)
         item["title"] = title
         items.append(item)
     return {"type": "array", "description": description, "prefixItems": items,
-            "minItems": len(titles), "maxItems": len(titles)}
+            "minItems": len(titles) if min_items is None else min_items, "maxItems": len(titles)}
 
 
 def _nullable(schema: dict) -> dict:
@@ -49,15 +49,18 @@ def _object(title: str, description: str, properties: dict, required=(), extra: 
 
 
 T = _num("the loop's clock when the message was written, s (monotonic; the log time is UTC)")
-MSG_FIELDS = ("sender", "time", "x", "y", "vx", "vy", "px", "py", "events", "seq")
-_MSG_TYPES = (INT, NUM, NUM, NUM, NUM, NUM, NUM, NUM, INT, INT)
+MSG_FIELDS = ("sender", "time", "x", "y", "vx", "vy", "px", "py", "events", "seq", "spread")
+_MSG_REQUIRED = MSG_FIELDS[:-1]  # logs written before the spread was sent have ten
+_MSG_TYPES = (INT, NUM, NUM, NUM, NUM, NUM, NUM, NUM, INT, INT, NUM)
 DECODED = _object("qbot.StateMessage", "a neighbour's broadcast state, as decoded",
                   {"sender": {**INT, "description": "robot id"}, "time": _num("sender time, s"),
                    "x": _num("hand position x_i, m"), "y": _num("hand position y_i, m"),
                    "vx": _num("hand velocity, m/s"), "vy": _num("hand velocity, m/s"),
                    "px": _num("source estimate p_s, m"), "py": _num("source estimate p_s, m"),
                    "events": {**INT, "description": "event counter mod 256"},
-                   "seq": {**INT, "description": "MAVLink sequence number"}}, required=MSG_FIELDS)
+                   "seq": {**INT, "description": "MAVLink sequence number"},
+                   "spread": _num("spread of the sender's particle cloud, m (null: not sent)")},
+                  required=_MSG_REQUIRED)
 DECODED.pop("$schema")
 
 CHANNELS: dict[str, dict] = {
@@ -68,8 +71,8 @@ CHANNELS: dict[str, dict] = {
         "wheels": _nullable(_tuple("the newest wheel speeds, rad/s, if they came", "t", "left", "right")),
         "reading": _nullable(_tuple("the newest signal reading o_r, if one came", "t", "value")),
         "rx": {"type": "array", "description": "the packets the step took (sender, time, x, y, vx, vy, px, py, "
-                                               "events, seq)",
-               "items": _tuple("one packet", *MSG_FIELDS, types=_MSG_TYPES)},
+                                               "events, seq, spread)",
+               "items": _tuple("one packet", *MSG_FIELDS, types=_MSG_TYPES, min_items=len(_MSG_REQUIRED))},
         "restart": {**BOOL, "description": "the operator asked to leave STOP"},
         "may_broadcast": {**BOOL, "description": "the last decision was RUN"},
         "devices": {"type": "object", "description": "what the failsafe knew of the devices",

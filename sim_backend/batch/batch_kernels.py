@@ -50,20 +50,20 @@ _jit = numba.njit(cache=True, fastmath=False, nogil=True)
 P_DT, P_L, P_MASS, P_J, P_WR, P_AXLE, P_JW, P_VMAX, P_OMAX, P_TMAX = range(10)
 P_ALPHA, P_BETA, P_GAMMA, P_FLOOR, P_MIN_INT, P_HEART, P_UMAX = range(10, 17)
 P_GAIN, P_LVMAX, P_RANGE, P_TIMEOUT = range(17, 21)
-P_DYNAMIC, P_THETA, P_DECAY, P_LINEAR, P_HORIZON, P_OWN_NOW = range(21, 27)
-N_PARAMS = 27
+P_DYNAMIC, P_THETA, P_DECAY, P_LINEAR, P_HORIZON, P_OWN_NOW, P_BY_SPREAD, P_MIN_SPREAD = range(21, 29)
+N_PARAMS = 29
 
 # -- the bundles the kernels take (named, so two arrays of one type cannot be swapped) -----------
 #: what every robot of the scenario is configured with
 Team = namedtuple("Team", "prm order offsets informed leader_offset include_self share_own")
 #: what each robot knows of the others, (receiver, sender) pairs
-Tables = namedtuple("Tables", "have rpos rvel rest rseq rtime rstate_t lost received counts linked m_linked "
+Tables = namedtuple("Tables", "have rpos rvel rest rspread rseq rtime rstate_t lost received counts linked m_linked "
                               "view_changed view_adj budget moved")
 #: the robots' own state, one row per robot
 Robots = namedtuple("Robots", "body tau state hand hvel p_s fused leader_init lx lv u_linked xhat vhat lhx "
-                              "lhv yz u dirty started last_event events g seq fire sendable m_norm eta eta_t")
+                              "lhv yz u dirty started last_event events g seq fire sendable m_norm eta eta_t spread fused_spread")
 #: packets as the receivers decode them: this tick's broadcasts, or the ones due for delivery
-Packets = namedtuple("Packets", "mask pos vel est seq")
+Packets = namedtuple("Packets", "mask pos vel est spread seq")
 
 #: relative band around the range inside which the exact ``hypot`` test decides
 _BAND = 1e-12
@@ -125,7 +125,7 @@ def pf_rows(ctrl, helper, P, hand, noise, draw, fns, states, scale, readings, ac
     bits as RobotCore's filter, whichever thread computes it. Then per robot ``code``:
     0 = estimate (14) in expectation, Ex/S, Ey/S, written to ``estimate``; 1 = ESS = S^2/Q
     fell below ``ess_min``: resample; 2 = degenerate weights: start again; -1 = no update.
-    ``sums[i]`` = (S, Q, Ex, Ey).
+    ``sums[i]`` = (S, Q, Ex, Ey, Er).
     """
     n = log_w.shape[0]
     i = claim(ctrl, n, helper)
@@ -145,7 +145,7 @@ def _pf_row(i, P, hand, noise, draw, fns, states, scale, readings, active, offse
         return
     if draw:
         PK.draw_uniform(fns[i], states[i], noise[i])
-    peak, s, q, ex, ey = PK.weigh_row(P[i, 0], P[i, 1], hand[i, 0], hand[i, 1], noise[i], scale,
+    peak, s, q, ex, ey, er = PK.weigh_row(P[i, 0], P[i, 1], hand[i, 0], hand[i, 1], noise[i], scale,
                                       readings[i], offset, half_slope, min_d2, inv2r, log_w[i], weights[i])
     if not math.isfinite(peak):
         code[i] = 2
@@ -154,6 +154,7 @@ def _pf_row(i, P, hand, noise, draw, fns, states, scale, readings, active, offse
     sums[i, 1] = q
     sums[i, 2] = ex
     sums[i, 3] = ey
+    sums[i, 4] = er
     if not (s > 0.0 and math.isfinite(s)):
         code[i] = 2
     elif s * s / q < ess_min:
@@ -232,6 +233,7 @@ def receive(now, inbox, tab, rob, track, timeout, rng):
             rvel[r, s, 1] = m_vel[s, 1]
             rest[r, s, 0] = m_est[s, 0]
             rest[r, s, 1] = m_est[s, 1]
+            tab.rspread[r, s] = inbox.spread[s]
             rseq[r, s] = m_seq[s]
             rtime[r, s] = now
             tab.rstate_t[r, s] = now  # the state's own receive time (a duplicate refreshes rtime only)
@@ -386,6 +388,7 @@ def relate(team, tab, rob, track):
     hand, p_s, fused, leader_init, lx, lv = rob.hand, rob.p_s, rob.fused, rob.leader_init, rob.lx, rob.lv
     u_linked, dirty = rob.u_linked, rob.dirty
     have, rpos, rest, linked, m_linked = tab.have, tab.rpos, tab.rest, tab.linked, tab.m_linked
+    rspread, fused_spread = tab.rspread, rob.fused_spread
     view_changed, view_adj, budget = tab.view_changed, tab.view_adj, tab.budget
     order, informed, offsets, leader_offset = team.order, team.informed, team.offsets, team.leader_offset
     include_self, prm = team.include_self, team.prm
@@ -413,26 +416,55 @@ def relate(team, tab, rob, track):
                 dirty[i] = True
         if track and view_changed[i]:
             refresh_view(i, linked, m_linked, rpos, view_adj, rng, rng2, budget)
-        # (15): [p_s] + linked estimates (by sender id), mean; own estimate when alone
-        k = 0
-        fx = 0.0
-        fy = 0.0
-        if include_self or count == 0:
-            fx = p_s[i, 0]
-            fy = p_s[i, 1]
-            k = 1
-        for jj in range(n):
-            j = order[jj]
-            if linked[i, j]:
-                if k == 0:
-                    fx = rest[i, j, 0]
-                    fy = rest[i, j, 1]
-                else:
-                    fx += rest[i, j, 0]
-                    fy += rest[i, j, 1]
-                k += 1
-        fused[i, 0] = fx / k
-        fused[i, 1] = fy / k
+        # (15): [p_s] + linked estimates (by sender id); own estimate when alone
+        by_spread = prm[P_BY_SPREAD] != 0.0
+        if by_spread:  # a spread not sent (0) anywhere: equal weights, as fusion.fuse_by_spread
+            for j in range(n):
+                if linked[i, j] and not rspread[i, j] > 0.0:
+                    by_spread = False
+        if by_spread:  # fusion.fuse_by_spread: w = 1 / max(s, s_min)^2, in row order
+            smin = prm[P_MIN_SPREAD]
+            fx = 0.0
+            fy = 0.0
+            tw = 0.0
+            if include_self or count == 0:
+                v = rob.spread[i] if rob.spread[i] > smin else smin
+                w = 1.0 / (v * v)
+                fx += w * p_s[i, 0]
+                fy += w * p_s[i, 1]
+                tw += w
+            for jj in range(n):
+                j = order[jj]
+                if linked[i, j]:
+                    v = rspread[i, j] if rspread[i, j] > smin else smin
+                    w = 1.0 / (v * v)
+                    fx += w * rest[i, j, 0]
+                    fy += w * rest[i, j, 1]
+                    tw += w
+            fused[i, 0] = fx / tw
+            fused[i, 1] = fy / tw
+            fused_spread[i] = 1.0 / math.sqrt(tw)
+        else:  # (15) as printed: the mean
+            k = 0
+            fx = 0.0
+            fy = 0.0
+            if include_self or count == 0:
+                fx = p_s[i, 0]
+                fy = p_s[i, 1]
+                k = 1
+            for jj in range(n):
+                j = order[jj]
+                if linked[i, j]:
+                    if k == 0:
+                        fx = rest[i, j, 0]
+                        fy = rest[i, j, 1]
+                    else:
+                        fx += rest[i, j, 0]
+                        fy += rest[i, j, 1]
+                    k += 1
+            fused[i, 0] = fx / k
+            fused[i, 1] = fy / k
+            fused_spread[i] = rob.spread[i]
         if informed[i]:
             if not leader_init[i]:  # x_0(0): where the formation puts the leader
                 lx[i, 0] = (xi - offsets[i, 0]) + leader_offset[0]
@@ -615,6 +647,12 @@ def act(t, team, tab, rob, out):
                 m_pos[i, 1] = np.float64(np.float32(xi1))
                 m_est[i, 0] = np.float64(np.float32(sx))
                 m_est[i, 1] = np.float64(np.float32(sy))
+                # QBOT_STATE.spread as mavlink_codec.encode_spread writes it (mm, 1..65535; 0 = none)
+                sp = rob.spread[i] if share_own else rob.fused_spread[i]
+                if math.isfinite(sp):
+                    out.spread[i] = min(65535.0, max(1.0, np.rint(sp * 1000.0))) / 1000.0
+                else:
+                    out.spread[i] = 0.0
                 ok = (math.isfinite(m_pos[i, 0]) and math.isfinite(m_pos[i, 1])
                       and math.isfinite(m_est[i, 0]) and math.isfinite(m_est[i, 1]))
                 m_vel[i, 0] = q0 / 1000.0

@@ -78,7 +78,7 @@ from qbot_runtime.config.scenario import Scenario
 from qbot_runtime.errors import ConfigError
 from qbot_runtime.algorithm.event_trigger import communication_frequency
 from qbot_runtime.algorithm.graph import leader_matrix, spectral_norm
-from qbot_runtime.algorithm.pf_kernels import gather, jitter, resample_systematic
+from qbot_runtime.algorithm.pf_kernels import cloud_spread, gather, jitter, resample_systematic
 from qbot_runtime.algorithm.resampling import RESAMPLERS
 from qbot_runtime.algorithm.signal_model import SignalModel
 from qbot_runtime.algorithm.vmath import generator_addresses
@@ -200,6 +200,8 @@ class BatchWorld:
         prm[K.P_LINEAR] = 1.0 if sc.trigger.hold == "linear" else 0.0
         prm[K.P_HORIZON] = sc.trigger.horizon
         prm[K.P_OWN_NOW] = 1.0 if sc.consensus.own_state == "current" else 0.0
+        prm[K.P_BY_SPREAD] = 1.0 if sc.fusion.weights == "spread" else 0.0
+        prm[K.P_MIN_SPREAD] = sc.fusion.min_spread
         prm[K.P_MIN_INT], prm[K.P_HEART] = sc.trigger.min_interval, sc.trigger.heartbeat
         prm[K.P_UMAX] = sc.consensus.u_max
         prm[K.P_GAIN] = sc.leader.step / self.dt if sc.leader.step_reading == "per_sample" else sc.leader.step
@@ -234,6 +236,8 @@ class BatchWorld:
         self.weights = np.empty((n, N))
         self.noise = np.zeros((n, N))
         self.estimate = np.empty((n, 2))
+        self.spread = np.empty(n)  # each cloud's spread, m (ParticleFilter.spread)
+        self.fused_spread = np.zeros(n)  # the spread of each fused estimate (fusion.fuse_by_spread)
         for i in range(n):
             self._reset_pf(i)
         self.model = SignalModel.from_config(sc.field)
@@ -243,7 +247,7 @@ class BatchWorld:
         self._rough = pfc.roughening / math.sqrt(N)
         self._cloud = np.empty((2, N))  # a resample's gathered cloud
         self._z = np.empty((N, 2))  # roughening draws, (N, 2) as ParticleFilter draws them
-        self._sums = np.empty((n, 4))
+        self._sums = np.empty((n, 5))
         self._d2 = np.empty(n)
         self._readings = np.empty(n)
         addresses = np.array([generator_addresses(rng) for rng in self.pf_rngs], np.uint64).reshape(n, 2)
@@ -273,6 +277,7 @@ class BatchWorld:
         self.rpos = np.zeros((n, n, 2))
         self.rvel = np.zeros((n, n, 2))
         self.rest = np.zeros((n, n, 2))
+        self.rspread = np.zeros((n, n))  # the spreads heard (QBOT_STATE.spread, m; 0 = not sent)
         self.rseq = np.zeros((n, n), np.int64)
         self.rtime = np.zeros((n, n))
         self.rstate_t = np.zeros((n, n))  # receive time of the stored state (not of duplicates)
@@ -324,12 +329,14 @@ class BatchWorld:
         self.m_pos = np.zeros((n, 2))
         self.m_vel = np.zeros((n, 2))
         self.m_est = np.zeros((n, 2))
+        self.m_spread = np.zeros(n)
         self.m_seq = np.zeros(n, np.int64)
         self.tx_mask = np.zeros((n, n), bool)
         self.pend_mask = np.zeros((D, n, n), bool)
         self.pend_pos = np.zeros((D, n, 2))
         self.pend_vel = np.zeros((D, n, 2))
         self.pend_est = np.zeros((D, n, 2))
+        self.pend_spread = np.zeros((D, n))
         self.pend_seq = np.zeros((D, n), np.int64)
         self.pend_any = np.zeros(D, bool)
         self.radio_sent = np.zeros(n, np.int64)
@@ -340,7 +347,8 @@ class BatchWorld:
         self._team = K.Team(prm=self.prm, order=self.order, offsets=self.offsets, informed=self.informed,
                             leader_offset=self.leader_offset, include_self=self.include_self,
                             share_own=self.share_own)
-        self._tables = K.Tables(have=self.have, rpos=self.rpos, rvel=self.rvel, rest=self.rest, rseq=self.rseq,
+        self._tables = K.Tables(have=self.have, rpos=self.rpos, rvel=self.rvel, rest=self.rest,
+                                rspread=self.rspread, rseq=self.rseq,
                                 rtime=self.rtime, rstate_t=self.rstate_t, lost=self.lost, received=self.radio_received,
                                 counts=self.table_counts, linked=self.linked, m_linked=self.m_linked,
                                 view_changed=self.view_changed, view_adj=self.view_adj, budget=self.view_budget,
@@ -351,10 +359,13 @@ class BatchWorld:
                                 xhat=self.xhat, vhat=self.vhat, lhx=self.lhx, lhv=self.lhv, yz=self.yz, u=self.u,
                                 dirty=self.dirty, started=self.started, last_event=self.last_event,
                                 events=self.events, g=self.g, seq=self.seq, fire=self.fired,
-                                sendable=self.sendable, m_norm=self.m_norm, eta=self.eta, eta_t=self.eta_t)
-        self._out = K.Packets(mask=self.tx_mask, pos=self.m_pos, vel=self.m_vel, est=self.m_est, seq=self.m_seq)
+                                sendable=self.sendable, m_norm=self.m_norm, eta=self.eta, eta_t=self.eta_t,
+                                spread=self.spread, fused_spread=self.fused_spread)
+        self._out = K.Packets(mask=self.tx_mask, pos=self.m_pos, vel=self.m_vel, est=self.m_est,
+                              spread=self.m_spread, seq=self.m_seq)
         self._inbox = [K.Packets(mask=self.pend_mask[d], pos=self.pend_pos[d], vel=self.pend_vel[d],
-                                 est=self.pend_est[d], seq=self.pend_seq[d]) for d in range(D)]
+                                 est=self.pend_est[d], spread=self.pend_spread[d], seq=self.pend_seq[d])
+                       for d in range(D)]
 
     # -- particle filter ------------------------------------------------------------------------
     def _reset_pf(self, i: int) -> None:
@@ -364,6 +375,7 @@ class BatchWorld:
         self.P[i].T[:] = u
         self.log_w[i].fill(0.0)
         self.estimate[i] = self.P[i].mean(axis=1)
+        self.spread[i] = cloud_spread(self.P[i], self.estimate[i])
 
     def _resample_and_roughen(self, i: int, total: float) -> None:
         """ParticleFilter._resample_and_roughen for robot i: the same kernels, the same draws."""
@@ -383,6 +395,7 @@ class BatchWorld:
             sigma = np.maximum(self._rough * np.asarray(ext), pfc.min_jitter)
             jitter(p, rng.standard_normal(out=self._z), sigma, self.lo, self.hi)
         self.estimate[i] = p.mean(axis=1)  # (14)
+        self.spread[i] = cloud_spread(p, self.estimate[i])
 
     def _draw_predict_noise(self) -> None:
         """The batch stream: the rand term of (11), unscaled, for every robot in one call."""
@@ -430,6 +443,12 @@ class BatchWorld:
                     self.pf_rngs[i].standard_normal(out=self.noise[i])
         code = self._code
         self._rows.run()
+        upd = code == 0  # the spread of the clouds weighed in expectation, as ParticleFilter.update
+        if upd.any():
+            sm = self._sums[upd]
+            mx = sm[:, 2] / sm[:, 0]
+            my = sm[:, 3] / sm[:, 0]
+            self.spread[upd] = np.sqrt(np.maximum(0.0, sm[:, 4] / sm[:, 0] - mx * mx - my * my))
         if code.max() > 0:
             for i in np.flatnonzero(code == 2):  # degenerate weights: start again
                 self.pf_reinitialisations[i] += 1
@@ -510,6 +529,7 @@ class BatchWorld:
             self.pend_pos[slot] = self.m_pos
             self.pend_vel[slot] = self.m_vel
             self.pend_est[slot] = self.m_est
+            self.pend_spread[slot] = self.m_spread
             self.pend_seq[slot] = self.m_seq
             self.pend_any[slot] = bool(mask.any())
         self.k += 1

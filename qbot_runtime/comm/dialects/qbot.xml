@@ -8,7 +8,8 @@
   <!-- (1..249), or the station's (security.station_id, 250 by default).               -->
   <!-- QBOT_STATE wire order (MAVLink 2 sorts fields by type size, stable):            -->
   <!--   uint32 time_boot_ms, float x, y, px, py, int16 vx, vy, uint8 events           -->
-  <!-- = 25 bytes: 37 on the wire unsigned, 50 signed (84-byte Zigbee broadcast).      -->
+  <!--   then the extension uint16 spread (not in the CRC extra: older frames decode)   -->
+  <!-- = 27 bytes: 39 on the wire unsigned, 52 signed (84-byte Zigbee broadcast).      -->
   <!-- Trailing zero bytes are truncated as MAVLink 2 requires; the receiver pads them -->
   <!-- back. Signed frame sizes of the others: STATUS 66, INFO 69, STATION_HEARTBEAT   -->
   <!-- 36, COMMAND 73, COMMAND_ACK 37 bytes.                                           -->
@@ -56,6 +57,8 @@
       <field type="float" name="px" units="m">Source estimate p_s, x.</field>
       <field type="float" name="py" units="m">Source estimate p_s, y.</field>
       <field type="uint8_t" name="events">Sender's event counter, mod 256.</field>
+      <extensions/>
+      <field type="uint16_t" name="spread" units="mm">Spread of the sender's particle cloud (root of the trace of its covariance), 1 mm to 65535 mm (saturated); 0 = not sent (a sender before dialect 2 extensions).</field>
     </message>
     <message id="42101" name="QBOT_STATUS">
       <description>A robot's status for the station, about twice a second (station.status_rate).</description>
