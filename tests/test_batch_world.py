@@ -57,6 +57,7 @@ def _compare_ticks(sc, seed, ticks, tol=1e-6, out=None):
     assert [len(t) for t in w.event_t] == [len(k) for k in b.event_ticks] == b.events.tolist()
     np.testing.assert_allclose(np.concatenate(w.event_t), np.concatenate(b.event_ticks) * b.dt, rtol=0, atol=1e-12)
     assert [nd.core.pf.resamples for nd in w.nodes] == b.pf_resamples.tolist()
+    assert [nd.core.pf.reseeds for nd in w.nodes] == b.pf_reseeds.tolist()
     assert [nd.radio.counters.received for nd in w.nodes] == b.radio_received.tolist()
     assert [sum(e.lost for e in nd.core.neighbours) for nd in w.nodes] == \
         (b.lost * b.have).sum(axis=1).tolist()
@@ -104,6 +105,15 @@ def test_matches_world_on_each_reading_of_35_and_17(variant):
     sc = short_case1("particle_filter.particles=300", "radio.loss=0.2", "radio.latency=0.003", *variant)
     fired, worst = _compare_ticks(sc, seed=6, ticks=500)
     assert fired > 5 and worst == 0.0
+
+
+def test_matches_world_when_the_detector_reseeds():
+    """A gate so tight that the team keeps leaving estimates out: the detector re-seeds, in
+    both simulators on the same ticks with the same draws."""
+    sc = short_case1("particle_filter.particles=300", "fusion.gate=0.2", "particle_filter.reseed_after=3")
+    out = []
+    fired, worst = _compare_ticks(sc, seed=5, ticks=400, out=out)
+    assert worst == 0.0 and out[0].pf_reseeds.sum() > 3
 
 
 def test_matches_world_with_loss_latency_timeouts_and_unsorted_ids():

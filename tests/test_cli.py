@@ -35,7 +35,7 @@ def test_sim_table_json_and_plots(tmp_path, capsys):
     assert [r["seed"] for r in doc["runs"]] == [4, 5]
     for k, robot in enumerate(doc["robots"]):
         per_run = [run["robots"][k] for run in doc["runs"]]
-        assert {tuple(sorted(x)) for x in per_run} == {("events", "filter_resets", "fre", "id", "le", "samples")}
+        assert {tuple(sorted(x)) for x in per_run} == {("events", "filter_reseeds", "filter_resets", "fre", "id", "le", "samples")}
         les = [x["le"] for x in per_run]
         assert robot["le_mean"] == pytest.approx(sum(les) / 2) and robot["le_max"] == max(les)
         assert robot["le_median"] <= robot["le_p90"] <= robot["le_max"]

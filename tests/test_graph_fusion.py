@@ -72,23 +72,23 @@ def test_fusion_by_spread_is_inverse_variance_with_a_floor():
     from qbot_runtime.algorithm.fusion import fuse_by_spread
 
     # own (0, 0) spread 0.1; heard (1, 0) spread 0.2 and (0, 3) spread 1.0: weights 100, 25, 1
-    fused, spread = fuse_by_spread((0.0, 0.0), 0.1, [((1.0, 0.0), 0.2), ((0.0, 3.0), 1.0)], True, 0.05)
+    fused, spread, _ = fuse_by_spread((0.0, 0.0), 0.1, [((1.0, 0.0), 0.2), ((0.0, 3.0), 1.0)], True, 0.05)
     np.testing.assert_allclose(fused, [25.0 / 126.0, 3.0 / 126.0])
     assert spread == pytest.approx(126.0 ** -0.5)
     # a collapsed cloud counts as min_spread: weights 400 (0.05) and 100, not 1e6 and 100
-    fused, _ = fuse_by_spread((0.0, 0.0), 0.001, [((1.0, 0.0), 0.1)], True, 0.05)
+    fused, _, _ = fuse_by_spread((0.0, 0.0), 0.001, [((1.0, 0.0), 0.1)], True, 0.05)
     np.testing.assert_allclose(fused, [100.0 / 500.0, 0.0])
     # without the own estimate, or alone
-    fused, _ = fuse_by_spread((9.0, 9.0), 0.1, [((1.0, 0.0), 0.2), ((3.0, 0.0), 0.2)], False, 0.05)
+    fused, _, _ = fuse_by_spread((9.0, 9.0), 0.1, [((1.0, 0.0), 0.2), ((3.0, 0.0), 0.2)], False, 0.05)
     np.testing.assert_allclose(fused, [2.0, 0.0])
-    fused, spread = fuse_by_spread((9.0, 9.0), 0.1, [], False, 0.05)
+    fused, spread, _ = fuse_by_spread((9.0, 9.0), 0.1, [], False, 0.05)
     assert fused.tolist() == [9.0, 9.0] and spread == pytest.approx(0.1)
 
 
 def test_fusion_by_spread_falls_back_to_15_when_a_spread_was_not_sent():
     from qbot_runtime.algorithm.fusion import fuse_by_spread
 
-    fused, spread = fuse_by_spread((0.0, 0.0), 0.1, [((3.0, 0.0), None), ((0.0, 3.0), 0.2)], True, 0.05)
+    fused, spread, _ = fuse_by_spread((0.0, 0.0), 0.1, [((3.0, 0.0), None), ((0.0, 3.0), 0.2)], True, 0.05)
     np.testing.assert_allclose(fused, [1.0, 1.0])
     assert spread == 0.1
 
@@ -100,7 +100,31 @@ def test_one_wrong_wide_filter_no_longer_drags_the_team():
 
     good1, good3, bad = ((15.05, 15.0), 0.3), ((15.0, 15.04), 0.15), ((16.6, 15.0), 1.2)
     equal = fuse([good1[0], bad[0], good3[0]], [1, 1, 1])
-    weighted, _ = fuse_by_spread(bad[0], bad[1], [good1, good3], True, 0.05)
+    weighted, _, _ = fuse_by_spread(bad[0], bad[1], [good1, good3], True, 0.05)
     src = np.array([15.0, 15.0])
     assert np.hypot(*(equal - src)) > 0.5
     assert np.hypot(*(weighted - src)) < 0.1
+
+
+def test_the_gate_leaves_out_a_collapsed_cloud_the_others_contradict():
+    """A cloud collapsed 1.5 m from the source (spread 5 mm: at the floor, the heaviest
+    weight) against two that agree: with the gate it is left out, whoever fuses."""
+    from qbot_runtime.algorithm.fusion import fuse_by_spread
+
+    bad, good2, good3 = ((16.5, 15.0), 0.005), ((15.02, 15.0), 0.1), ((15.0, 14.97), 0.12)
+    src = np.array([15.0, 15.0])
+    kept, _, left = fuse_by_spread(bad[0], bad[1], [good2, good3], True, 0.05, gate=0.0)
+    assert np.hypot(*(kept - src)) > 1.0 and not left  # the collapsed cloud outweighs both
+    fused, spread, left = fuse_by_spread(bad[0], bad[1], [good2, good3], True, 0.05, gate=3.0)
+    assert left and np.hypot(*(fused - src)) < 0.05  # the bad robot itself takes the team's
+    assert spread == pytest.approx((1 / 0.1 ** 2 + 1 / 0.12 ** 2) ** -0.5)
+    fused, _, left = fuse_by_spread(good2[0], good2[1], [bad, good3], True, 0.05, gate=3.0)
+    assert not left and np.hypot(*(fused - src)) < 0.05  # and a good one leaves it out too
+    # two estimates that disagree: no majority, nothing left out
+    fused, _, left = fuse_by_spread(bad[0], bad[1], [good2], True, 0.05, gate=3.0)
+    assert not left and np.hypot(*(fused - src)) > 1.0
+    # estimates that agree within their spreads: all kept, as without the gate
+    agree = [((15.1, 15.0), 0.3), ((14.9, 15.1), 0.2)]
+    a, _, _ = fuse_by_spread((15.0, 14.9), 0.25, agree, True, 0.05, gate=3.0)
+    b, _, _ = fuse_by_spread((15.0, 14.9), 0.25, agree, True, 0.05, gate=0.0)
+    assert a.tolist() == b.tolist()

@@ -13,9 +13,12 @@ its covariance, sent in the packet), the inverse-variance weighting of independe
 (the fusion step of a distributed Kalman or information filter; Bar-Shalom, Li, Kirubarajan,
 "Estimation with Applications to Tracking and Navigation", 2001, section 11.3's convex
 combination with scalar variances). The floor s_min keeps a collapsed cloud (spread of a few
-mm) from outweighing every other; a cloud that is confidently wrong is the filter's
-detector's to catch, not the fusion's. An estimate whose spread was not sent (a sender of
-the first dialect) makes the robot fall back to equal weights.
+mm) from outweighing every other, and ``fusion.gate`` leaves out an estimate that the others
+contradict (:func:`fuse_by_spread`): a cloud that collapsed where the source is not is both
+narrow and far from the others. When the robot's own estimate is the one left out for
+``particle_filter.reseed_after`` readings in a row, RobotCore re-seeds part of its cloud
+around the team's estimate (:meth:`ParticleFilter.reseed`). An estimate whose spread was not
+sent (a sender of the first dialect) makes the robot fall back to equal weights.
 """
 
 from __future__ import annotations
@@ -60,22 +63,57 @@ def fuse_all(estimates: np.ndarray, adjacency: np.ndarray, include_self: bool = 
     return a @ np.asarray(estimates, float) / a.sum(axis=1, keepdims=True)
 
 
-def fuse_by_spread(own, own_spread, heard, include_self: bool = True, min_spread: float = 0.05):
-    """(15) with inverse-variance weights: returns (p'_s, its spread sqrt(1 / sum w)).
+def _active_sums(px, py, w, active):
+    """sum w, sum w x, sum w y over the active rows, in row order (the batch world's order)."""
+    tw = sx = sy = 0.0
+    for j in range(len(w)):
+        if active[j]:
+            tw += w[j]
+            sx += w[j] * px[j]
+            sy += w[j] * py[j]
+    return tw, sx, sy
+
+
+def fuse_by_spread(own, own_spread, heard, include_self: bool = True, min_spread: float = 0.05,
+                   gate: float = 0.0):
+    """(15) with inverse-variance weights and outlier rejection: (p'_s, its spread, own left out).
 
     ``heard`` holds (estimate, spread) pairs of the linked robots, in the order the batch
-    world adds them (by sender id); a spread of None anywhere gives (15) with equal weights
-    and the own spread. Sums in row order, as :func:`fuse`.
+    world adds them (by sender id). Each row j weighs w_j = 1 / max(s_j, min_spread)^2.
+    With ``gate`` > 0 and at least three rows, the row farthest from the fusion of the others,
+    |p_j - q_j|^2 > gate^2 (1 / w_j + 1 / W_others), is left out, and again while one is
+    (chi-square gating of each estimate against the others, worst first; one wrong filter
+    cannot pull the others' fusion far, so it stands out most). A spread of None anywhere
+    gives (15) with equal weights and the own spread.
     """
     heard = list(heard)
-    rows = ([(tuple(own), own_spread)] if include_self or not heard else []) + [(tuple(e), s) for e, s in heard]
+    with_own = include_self or not heard
+    rows = ([(tuple(own), own_spread)] if with_own else []) + [(tuple(e), s) for e, s in heard]
     if any(s is None for _, s in rows):
-        return fuse([e for e, _ in rows], [1.0] * len(rows)), own_spread
-    sx = sy = total = 0.0
-    for (px, py), s in rows:
+        return fuse([e for e, _ in rows], [1.0] * len(rows)), own_spread, False
+    px, py, w = [], [], []
+    for (x, y), s in rows:
         v = s if s > min_spread else min_spread
-        w = 1.0 / (v * v)
-        sx += w * px
-        sy += w * py
-        total += w
-    return np.array([sx / total, sy / total]), 1.0 / math.sqrt(total)
+        px.append(x)
+        py.append(y)
+        w.append(1.0 / (v * v))
+    active = [True] * len(rows)
+    left = len(rows)
+    g2 = gate * gate
+    while gate > 0.0 and left >= 3:
+        tw, sx, sy = _active_sums(px, py, w, active)
+        worst, worst_r = -1, 1.0
+        for j in range(len(rows)):
+            if active[j]:
+                wo = tw - w[j]
+                dx = px[j] - (sx - w[j] * px[j]) / wo
+                dy = py[j] - (sy - w[j] * py[j]) / wo
+                r = (dx * dx + dy * dy) / (g2 * (1.0 / w[j] + 1.0 / wo))
+                if r > worst_r:
+                    worst, worst_r = j, r
+        if worst < 0:
+            break
+        active[worst] = False
+        left -= 1
+    tw, sx, sy = _active_sums(px, py, w, active)
+    return np.array([sx / tw, sy / tw]), 1.0 / math.sqrt(tw), bool(with_own and not active[0])

@@ -28,8 +28,8 @@ import math
 import numpy as np
 
 from qbot_runtime.config.scenario import ArenaSection, ParticleFilterSection
-from qbot_runtime.algorithm.pf_kernels import (HAVE_NUMBA, cloud_spread, gather, jitter, resample_systematic,
-                                               spread_from_sums, update_in_place)
+from qbot_runtime.algorithm.pf_kernels import (HAVE_NUMBA, cloud_spread, gather, jitter, reseed_indexes,
+                                               resample_systematic, spread_from_sums, update_in_place)
 from qbot_runtime.algorithm.resampling import RESAMPLERS
 from qbot_runtime.algorithm.signal_model import SignalModel, draw_noise
 
@@ -78,6 +78,7 @@ class ParticleFilter:
         self.updates = 0
         self.resamples = 0
         self.reinitialisations = 0
+        self.reseeds = 0  #: partial re-initialisations about the team's estimate (:meth:`reseed`)
         self.skipped = 0
         self.reset()
 
@@ -157,6 +158,21 @@ class ParticleFilter:
             sigma = np.maximum(self._rough * np.asarray(ext), self.cfg.min_jitter)
             z = self.rng.standard_normal(out=self._z)  # (N, 2): the draws' order of earlier versions
             jitter(self._p, z, sigma, self.lo, self.hi, self.use_numba)
+
+    def reseed(self, center, sd: float) -> None:
+        """Partial re-initialisation: every 1/``reseed_fraction``-th particle is drawn again from a
+        gaussian of ``sd`` per axis about ``center`` (the team's estimate, when the team's fusion
+        has left this filter's estimate out), kept in the arena; then equal weights, so the
+        particles that stay count as a sample of what the filter believed."""
+        idx = reseed_indexes(self.n, self.cfg.reseed_fraction)
+        m = len(range(*idx.indices(self.n)))
+        z = self.rng.standard_normal(size=(m, 2))
+        self._p[:, idx] = np.clip(np.asarray(center, float) + z * sd, self.lo, self.hi).T
+        self.log_w.fill(0.0)
+        self.weights.fill(1.0 / self.n)
+        self.estimate = self._p.mean(axis=1)
+        self.spread = cloud_spread(self._p, self.estimate)
+        self.reseeds += 1
 
     def _reinitialise(self) -> None:
         """The weights degenerated (all zero, NaN): start again from the uniform prior."""

@@ -282,6 +282,12 @@ def update_in_place(px, py, x, y, noise, reading, offset, half_slope, min_d2, R,
             float(weights @ (px * px + py * py)))
 
 
+def reseed_indexes(n: int, fraction: float) -> slice:
+    """The particles a re-seed draws again: every round(1 / fraction)-th of the cloud (its
+    order is its ancestors', which says nothing of where they are)."""
+    return slice(0, n, max(1, int(round(1.0 / fraction))))
+
+
 def spread_from_sums(s: float, ex: float, ey: float, er: float) -> float:
     """Root of the trace of the weighted covariance from the sums of :func:`update_in_place`:
     sqrt(Er / S - (Ex / S)^2 - (Ey / S)^2), at least 0."""

@@ -124,6 +124,7 @@ class RobotCore:
         self._m_value = 0.0
         self.m_norm = 0.0  #: ||M|| of (17) on the last tick (trigger.m_norm when it is set)
         self.packets_ignored = 0
+        self.left_out = 0  #: ticks in a row in which the team's fusion left the own estimate out
         self.state = None  #: the last estimated body state
         self.timer = None  #: optional stage timer: timer.mark(stage) when a stage ends
 
@@ -199,8 +200,16 @@ class RobotCore:
         # (15) with a_ii = 1 (include_self) over the robots heard within range
         fc = self.sc.fusion
         if fc.weights == "spread":
-            fused, fused_spread = fuse_by_spread(p_s, self.pf.spread, [(n.msg.estimate, n.msg.spread) for n in linked],
-                                                 fc.include_self, fc.min_spread)
+            fused, fused_spread, left_out = fuse_by_spread(
+                p_s, self.pf.spread, [(n.msg.estimate, n.msg.spread) for n in linked],
+                fc.include_self, fc.min_spread, fc.gate)
+            # the detector: the team has contradicted this filter for reseed_after ticks in a row
+            self.left_out = self.left_out + 1 if left_out else 0
+            after = self.sc.particle_filter.reseed_after
+            if after and self.left_out >= after:
+                self.pf.reseed(fused, max(fused_spread, fc.min_spread))
+                self.left_out = 0
+                p_s = self.pf.estimate
         else:
             fused, fused_spread = fuse_robot(p_s, [n.msg.estimate for n in linked], fc.include_self), self.pf.spread
 

@@ -173,6 +173,8 @@ class ParticleFilterSection:
     resampler: Literal["systematic", "stratified", "multinomial"] = key("systematic", "resampling scheme")
     roughening: float = key(0.2, "K of roughening jitter sigma = K x E x N^(-1/2) after a resample, E the cloud's extent (0 = off); 0.2 keeps the cloud from collapsing while the robots stand still (0.05 left 1 run in 3 of case 1 beyond 0.3 m)", (non_negative, "must be >= 0"))
     min_jitter: float = key(0.01, "floor of the roughening sigma in m, so a collapsed cloud can still move (0.002 let one creep 0.24 m in 10 s)", (non_negative, "must be >= 0"))
+    reseed_after: int = key(100, "the detector: after this many ticks in a row in which the team's fusion leaves the robot's own estimate out (fusion.gate), part of its cloud is drawn again around the team's estimate (0 = never)", (lambda v: v >= 0, "must be >= 0"))
+    reseed_fraction: float = key(0.5, "fraction of the particles a re-seed draws again (every 1/fraction-th), gaussian about the team's estimate with its spread (at least fusion.min_spread) per axis", (lambda v: 0.0 < v <= 1.0, "must be in (0, 1]"))
 
 
 @dataclass(frozen=True)
@@ -181,6 +183,7 @@ class FusionSection:
     share: Literal["own", "fused"] = key("own", "estimate put in packets: own p_s of (14) as (15) reads, or fused p'_s as Algorithm 1 reads")
     weights: Literal["spread", "equal"] = key("spread", "weights of (15): 'spread' (each estimate by the inverse square of its cloud's spread, sent in the packet: inverse-variance weighting), or 'equal' (a_ij = 1, as printed)")
     min_spread: float = key(0.05, "with weights 'spread', a spread below this counts as this, m (a collapsed cloud does not outweigh every other)", (positive, "must be > 0"))
+    gate: float = key(3.0, "with weights 'spread' and three estimates or more, leave out the estimate farthest from the fusion of the others while it is more than this many standard deviations from it (0 = keep all)", (non_negative, "must be >= 0"))
 
 
 @dataclass(frozen=True)

@@ -615,7 +615,7 @@ class RobotRuntime:
                     "loop": None if st is None else {"ticks": st.ticks, "overruns": st.overruns,
                                                      "skipped": st.skipped, "achieved_rate": st.achieved_rate},
                     "failsafe_transitions": self.supervisor.failsafe.transition_count,
-                    "pf_resamples": self.core.pf.resamples}
+                    "pf_resamples": self.core.pf.resamples, "pf_reseeds": self.core.pf.reseeds}
         counters.update(self.fault_summary())
         self.summary = self.logger.summary(self.clock.now(), self.sc.source, counters)
         log, self.log = self.log, None

@@ -346,9 +346,11 @@ def run_record(res) -> dict:
     """One run of ``qbot sim --json``'s ``runs``: its seed, and per robot fre_i, LE_i, events,
     ticks and filter resets (re-initialisations of its particle cloud)."""
     resets = res.counters.get("pf_reinitialisations") or [0] * len(res.ids)
+    reseeds = res.counters.get("pf_reseeds") or [0] * len(res.ids)
     return {"seed": res.seed, "wall_s": res.wall_s,
             "robots": [{"id": rid, "fre": res.fre[k], "le": res.le[k], "events": res.events[k],
-                        "samples": res.samples[k], "filter_resets": int(resets[k])} for k, rid in enumerate(res.ids)]}
+                        "samples": res.samples[k], "filter_resets": int(resets[k]),
+                        "filter_reseeds": int(reseeds[k])} for k, rid in enumerate(res.ids)]}
 
 
 def _write(path: Path, text: str) -> None:

@@ -50,8 +50,8 @@ _jit = numba.njit(cache=True, fastmath=False, nogil=True)
 P_DT, P_L, P_MASS, P_J, P_WR, P_AXLE, P_JW, P_VMAX, P_OMAX, P_TMAX = range(10)
 P_ALPHA, P_BETA, P_GAMMA, P_FLOOR, P_MIN_INT, P_HEART, P_UMAX = range(10, 17)
 P_GAIN, P_LVMAX, P_RANGE, P_TIMEOUT = range(17, 21)
-P_DYNAMIC, P_THETA, P_DECAY, P_LINEAR, P_HORIZON, P_OWN_NOW, P_BY_SPREAD, P_MIN_SPREAD = range(21, 29)
-N_PARAMS = 29
+P_DYNAMIC, P_THETA, P_DECAY, P_LINEAR, P_HORIZON, P_OWN_NOW, P_BY_SPREAD, P_MIN_SPREAD, P_GATE = range(21, 30)
+N_PARAMS = 30
 
 # -- the bundles the kernels take (named, so two arrays of one type cannot be swapped) -----------
 #: what every robot of the scenario is configured with
@@ -61,7 +61,7 @@ Tables = namedtuple("Tables", "have rpos rvel rest rspread rseq rtime rstate_t l
                               "view_changed view_adj budget moved")
 #: the robots' own state, one row per robot
 Robots = namedtuple("Robots", "body tau state hand hvel p_s fused leader_init lx lv u_linked xhat vhat lhx "
-                              "lhv yz u dirty started last_event events g seq fire sendable m_norm eta eta_t spread fused_spread")
+                              "lhv yz u dirty started last_event events g seq fire sendable m_norm eta eta_t spread fused_spread left_out")
 #: packets as the receivers decode them: this tick's broadcasts, or the ones due for delivery
 Packets = namedtuple("Packets", "mask pos vel est spread seq")
 
@@ -382,17 +382,64 @@ def refresh_view(i, linked, m_linked, rpos, view_adj, rng, rng2, budget):
 
 
 # -- linked sets, fusion, leader ------------------------------------------------------------------
+@numba.njit(inline="always")
+def _active_sums(px, py, w, active, nr):
+    """fusion._active_sums: sum w, sum w x, sum w y over the active rows 0 .. nr - 1, in order."""
+    tw = 0.0
+    sx = 0.0
+    sy = 0.0
+    for j in range(nr):
+        if active[j]:
+            tw += w[j]
+            sx += w[j] * px[j]
+            sy += w[j] * py[j]
+    return tw, sx, sy
+
+
+@numba.njit(inline="always")
+def _gated_fusion(px, py, w, active, nr, gate):
+    """fusion.fuse_by_spread on rows 0 .. nr - 1: the worst row left out while it is gated away
+    from the others (at least three rows), then the weighted mean; returns (x, y, sum w)."""
+    for j in range(nr):
+        active[j] = True
+    left = nr
+    g2 = gate * gate
+    while gate > 0.0 and left >= 3:
+        tw, sx, sy = _active_sums(px, py, w, active, nr)
+        worst = -1
+        worst_r = 1.0
+        for j in range(nr):
+            if active[j]:
+                wo = tw - w[j]
+                dx = px[j] - (sx - w[j] * px[j]) / wo
+                dy = py[j] - (sy - w[j] * py[j]) / wo
+                r = (dx * dx + dy * dy) / (g2 * (1.0 / w[j] + 1.0 / wo))
+                if r > worst_r:
+                    worst = j
+                    worst_r = r
+        if worst < 0:
+            break
+        active[worst] = False
+        left -= 1
+    tw, sx, sy = _active_sums(px, py, w, active, nr)
+    return sx / tw, sy / tw, tw
+
+
 @_jit
 def relate(team, tab, rob, track):
     """a_ij, (15) over the robots heard within range, (32) + (8) for the informed robots."""
     hand, p_s, fused, leader_init, lx, lv = rob.hand, rob.p_s, rob.fused, rob.leader_init, rob.lx, rob.lv
     u_linked, dirty = rob.u_linked, rob.dirty
     have, rpos, rest, linked, m_linked = tab.have, tab.rpos, tab.rest, tab.linked, tab.m_linked
-    rspread, fused_spread = tab.rspread, rob.fused_spread
+    rspread, fused_spread, left_out = tab.rspread, rob.fused_spread, rob.left_out
     view_changed, view_adj, budget = tab.view_changed, tab.view_adj, tab.budget
     order, informed, offsets, leader_offset = team.order, team.informed, team.offsets, team.leader_offset
     include_self, prm = team.include_self, team.prm
     n = hand.shape[0]
+    rx = np.empty(n + 1)  # the rows of the gated fusion: estimates and weights
+    ry = np.empty(n + 1)
+    rw = np.empty(n + 1)
+    act_row = np.empty(n + 1, np.bool_)
     rng = prm[P_RANGE]
     rng2 = rng * rng
     dt = prm[P_DT]
@@ -422,28 +469,33 @@ def relate(team, tab, rob, track):
             for j in range(n):
                 if linked[i, j] and not rspread[i, j] > 0.0:
                     by_spread = False
-        if by_spread:  # fusion.fuse_by_spread: w = 1 / max(s, s_min)^2, in row order
+        if by_spread:  # fusion.fuse_by_spread: w = 1 / max(s, s_min)^2, in row order, gated
             smin = prm[P_MIN_SPREAD]
-            fx = 0.0
-            fy = 0.0
-            tw = 0.0
-            if include_self or count == 0:
+            nr = 0
+            with_own = include_self or count == 0
+            if with_own:
                 v = rob.spread[i] if rob.spread[i] > smin else smin
-                w = 1.0 / (v * v)
-                fx += w * p_s[i, 0]
-                fy += w * p_s[i, 1]
-                tw += w
+                rx[0] = p_s[i, 0]
+                ry[0] = p_s[i, 1]
+                rw[0] = 1.0 / (v * v)
+                nr = 1
             for jj in range(n):
                 j = order[jj]
                 if linked[i, j]:
                     v = rspread[i, j] if rspread[i, j] > smin else smin
-                    w = 1.0 / (v * v)
-                    fx += w * rest[i, j, 0]
-                    fy += w * rest[i, j, 1]
-                    tw += w
-            fused[i, 0] = fx / tw
-            fused[i, 1] = fy / tw
+                    rx[nr] = rest[i, j, 0]
+                    ry[nr] = rest[i, j, 1]
+                    rw[nr] = 1.0 / (v * v)
+                    nr += 1
+            fx, fy, tw = _gated_fusion(rx, ry, rw, act_row, nr, prm[P_GATE])
+            fused[i, 0] = fx
+            fused[i, 1] = fy
             fused_spread[i] = 1.0 / math.sqrt(tw)
+            # the detector: ticks in a row in which the team left the own estimate out
+            if with_own and not act_row[0]:
+                left_out[i] += 1
+            else:
+                left_out[i] = 0
         else:  # (15) as printed: the mean
             k = 0
             fx = 0.0

@@ -78,7 +78,7 @@ from qbot_runtime.config.scenario import Scenario
 from qbot_runtime.errors import ConfigError
 from qbot_runtime.algorithm.event_trigger import communication_frequency
 from qbot_runtime.algorithm.graph import leader_matrix, spectral_norm
-from qbot_runtime.algorithm.pf_kernels import cloud_spread, gather, jitter, resample_systematic
+from qbot_runtime.algorithm.pf_kernels import cloud_spread, gather, jitter, reseed_indexes, resample_systematic
 from qbot_runtime.algorithm.resampling import RESAMPLERS
 from qbot_runtime.algorithm.signal_model import SignalModel
 from qbot_runtime.algorithm.vmath import generator_addresses
@@ -202,6 +202,7 @@ class BatchWorld:
         prm[K.P_OWN_NOW] = 1.0 if sc.consensus.own_state == "current" else 0.0
         prm[K.P_BY_SPREAD] = 1.0 if sc.fusion.weights == "spread" else 0.0
         prm[K.P_MIN_SPREAD] = sc.fusion.min_spread
+        prm[K.P_GATE] = sc.fusion.gate
         prm[K.P_MIN_INT], prm[K.P_HEART] = sc.trigger.min_interval, sc.trigger.heartbeat
         prm[K.P_UMAX] = sc.consensus.u_max
         prm[K.P_GAIN] = sc.leader.step / self.dt if sc.leader.step_reading == "per_sample" else sc.leader.step
@@ -238,6 +239,8 @@ class BatchWorld:
         self.estimate = np.empty((n, 2))
         self.spread = np.empty(n)  # each cloud's spread, m (ParticleFilter.spread)
         self.fused_spread = np.zeros(n)  # the spread of each fused estimate (fusion.fuse_by_spread)
+        self.left_out = np.zeros(n, np.int64)  # ticks in a row the team's fusion left the own estimate out
+        self.pf_reseeds = np.zeros(n, np.int64)
         for i in range(n):
             self._reset_pf(i)
         self.model = SignalModel.from_config(sc.field)
@@ -360,7 +363,7 @@ class BatchWorld:
                                 dirty=self.dirty, started=self.started, last_event=self.last_event,
                                 events=self.events, g=self.g, seq=self.seq, fire=self.fired,
                                 sendable=self.sendable, m_norm=self.m_norm, eta=self.eta, eta_t=self.eta_t,
-                                spread=self.spread, fused_spread=self.fused_spread)
+                                spread=self.spread, fused_spread=self.fused_spread, left_out=self.left_out)
         self._out = K.Packets(mask=self.tx_mask, pos=self.m_pos, vel=self.m_vel, est=self.m_est,
                               spread=self.m_spread, seq=self.m_seq)
         self._inbox = [K.Packets(mask=self.pend_mask[d], pos=self.pend_pos[d], vel=self.pend_vel[d],
@@ -376,6 +379,18 @@ class BatchWorld:
         self.log_w[i].fill(0.0)
         self.estimate[i] = self.P[i].mean(axis=1)
         self.spread[i] = cloud_spread(self.P[i], self.estimate[i])
+
+    def _reseed(self, i: int, center, sd: float) -> None:
+        """ParticleFilter.reseed for robot i: the same draws from its generator."""
+        N = self.N
+        idx = reseed_indexes(N, self.sc.particle_filter.reseed_fraction)
+        m = len(range(*idx.indices(N)))
+        z = self.pf_rngs[i].standard_normal(size=(m, 2))
+        self.P[i][:, idx] = np.clip(np.asarray(center, float) + z * sd, self.lo, self.hi).T
+        self.log_w[i].fill(0.0)
+        self.estimate[i] = self.P[i].mean(axis=1)
+        self.spread[i] = cloud_spread(self.P[i], self.estimate[i])
+        self.pf_reseeds[i] += 1
 
     def _resample_and_roughen(self, i: int, total: float) -> None:
         """ParticleFilter._resample_and_roughen for robot i: the same kernels, the same draws."""
@@ -506,6 +521,13 @@ class BatchWorld:
         K.sense(self.body, self.prm, self.state, self.hand, self.hand_velocity)
         self._update_pf()
         K.relate(self._team, self._tables, self._robots, self.m_fixed is None)
+        after = self.sc.particle_filter.reseed_after
+        if after and self.sc.fusion.weights == "spread":  # the detector (RobotCore.step)
+            due = self.left_out >= after
+            if due.any():
+                for i in np.flatnonzero(due):
+                    self._reseed(i, self.fused[i].copy(), max(float(self.fused_spread[i]), self.sc.fusion.min_spread))
+                    self.left_out[i] = 0
         self._update_m_norm()
         # fused and the leader as the robots used them this tick (act advances the bodies)
         K.act(t, self._team, self._tables, self._robots, self._out)
@@ -575,6 +597,7 @@ class BatchWorld:
             counters={
                 "pf_resamples": self.pf_resamples.tolist(),
                 "pf_reinitialisations": self.pf_reinitialisations.tolist(),
+                "pf_reseeds": self.pf_reseeds.tolist(),
                 "radio_sent": self.radio_sent.tolist(),
                 "radio_received": self.radio_received.tolist(),
                 "bad_packets": [0] * n,

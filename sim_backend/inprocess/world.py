@@ -120,7 +120,7 @@ class World:
         sc = self.sc
         rec = record_run(sc, len(self.nodes), self.step, self._sample, progress)
         for lg in self.loggers:
-            lg.summary(self.clock.t, sc.source, {"pf_resamples": lg.core.pf.resamples})
+            lg.summary(self.clock.t, sc.source, {"pf_resamples": lg.core.pf.resamples, "pf_reseeds": lg.core.pf.reseeds})
             lg.log.close()
         src = np.asarray(sc.source, float)
         triggers = [node.core.trigger for node in self.nodes]
@@ -134,6 +134,7 @@ class World:
             counters={
                 "pf_resamples": [nd.core.pf.resamples for nd in self.nodes],
                 "pf_reinitialisations": [nd.core.pf.reinitialisations for nd in self.nodes],
+                "pf_reseeds": [nd.core.pf.reseeds for nd in self.nodes],
                 "radio_sent": [nd.radio.counters.sent for nd in self.nodes],
                 "radio_received": [nd.radio.counters.received for nd in self.nodes],
                 "bad_packets": [nd.bad_packets for nd in self.nodes],
