@@ -238,7 +238,12 @@ def test_a_station_that_dies_mid_trial_stops_every_wheel(tmp_path):
         stops = [(t, m) for _, t, m in open_log(trial / f"robot{rid}.mcap").messages("/failsafe")
                  if m.get("to") == "STOP"]
         assert stops and stops[0][1]["cause"] == "station_lost"
-        assert t_kill + 0.8 < stops[0][0] < t_kill + 1.5  # the last heartbeat came up to 0.2 s before the kill
+        # the last heartbeat left up to one period (0.2 s) before the kill, or two when the station
+        # process was late by a few ms on a loaded machine; the robot waited station_timeout for it
+        assert t_kill + 0.6 < stops[0][0] < t_kill + 1.5
+        lost = [m for _, _, m in open_log(trial / f"robot{rid}.mcap").messages("/station")
+                if m.get("event") == "station_lost"]
+        assert lost and float(lost[0]["detail"].split()[3]) >= 1.0, lost  # "no heartbeat for 1.000 s"
     # on the bodies: the wheels stop by the time the last robot's STOP and its braking are over, and stay stopped
     last = max(t for rid in (1, 2, 3) for _, t, m in open_log(trial / f"robot{rid}.mcap").messages("/failsafe")
                if m.get("to") == "STOP")
