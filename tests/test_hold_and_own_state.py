@@ -92,3 +92,27 @@ def test_the_own_state_now_ends_the_chatter_of_a_converged_team():
     # the last 2 s: tens of events a second against a few
     assert all(b > 20 for b in counts["broadcast"]), counts
     assert all(c * 4 < b for c, b in zip(counts["current"], counts["broadcast"])), counts
+
+
+@pytest.mark.parametrize("hold", ["linear", "zero"])
+def test_the_per_tick_float_path_is_35_as_the_consensus_module_writes_it(hold):
+    """RobotCore's float form of (35) (the per-tick path) against consensus.formation_errors and
+    consensus_control, the transcription the equation tests hold, on the same states."""
+    from qbot_runtime.algorithm.consensus import consensus_control, formation_errors
+
+    core = _core(f"trigger.hold={hold}", "consensus.u_max=3.0")  # robot 1 hosts the leader
+    core.neighbours.update(_msg(2, 1.0, (4.2, 3.1), (0.7, -0.4), 1), now=1.0)
+    core.neighbours.update(_msg(3, 1.05, (2.9, 4.3), (-0.2, 0.9), 1), now=1.05)
+    linked = list(core.neighbours)
+    t, x, v = 1.1, np.array([3.05, 2.95]), np.array([0.3, 0.1])
+    lx, lv = np.array([3.5, 3.4]), np.array([0.2, 0.2])
+    y, z = core._formation_errors(linked, t, (x, v, lx, lv))
+    moved = [(np.asarray(n.msg.position) + (np.asarray(n.msg.velocity) * (t - n.state_received)
+                                            if hold == "linear" else 0.0),
+              n.msg.velocity, core.offsets[n.sender], 1.0) for n in linked]
+    ry, rz = formation_errors(x, v, core.offset, moved, (lx, lv, core.sc.leader.offset, 1.0))
+    np.testing.assert_allclose(y, ry, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(z, rz, rtol=0, atol=1e-15)
+    u = core._control(y, z)
+    np.testing.assert_allclose(u, consensus_control(ry, rz, core.alpha, core.beta, 3.0), rtol=0, atol=1e-14)
+    assert np.hypot(*u) == pytest.approx(3.0)  # saturated

@@ -10,8 +10,9 @@ In terms of the formation errors y_i, z_i of the trigger, u_i = alpha y_i + beta
 
 RobotCore's defaults read it otherwise (docs/design.md section 4): the robot's own state and
 its leader's are taken now (``consensus.own_state: current``), and a neighbour's broadcast
-position moves on with its broadcast velocity (``trigger.hold: linear``); the function below
-takes whatever states it is given.
+position moves on with its broadcast velocity (``trigger.hold: linear``); the functions below
+take whatever states they are given. RobotCore evaluates (35) every tick with a float restatement
+of them (no small numpy arrays on the per-tick path); a test holds the two equal.
 """
 
 from __future__ import annotations
