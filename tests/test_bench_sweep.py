@@ -140,6 +140,25 @@ def test_tiny_sweep_rows(reference):
     assert table[0].split()[:3] == ["trigger.floor", "consensus.alpha", "runs"] and "LE_3" in table[0]
     assert table[1].split()[:3] == ["0.5", "17", "2"] and table[2].split()[:3] == ["2.0", "17", "2"]
     assert json.loads(json.dumps(rows_to_data(rows)))[1]["combo"]["trigger.floor"] == "2.0"
+    assert all(r.run_wall_s > 0 for r in rows) and table[0].split()[3] == "s/run"
+
+
+def test_sweep_reports_its_cost_and_a_resumed_one_says_nothing_ran(tmp_path):
+    from qbot_runtime.tools.sweep import format_cost
+
+    stats = {}
+    rows = run_sweep(CASE1, GRID, runs=1, seed=3, jobs=1, overrides=TINY, out_dir=tmp_path, stats=stats)
+    assert stats["runs"] == stats["ran"] == 2 and stats["wall_s"] > 0
+    # per hour from this call's wall time; per run from the workers' own run times
+    assert stats["runs_per_hour"] == pytest.approx(3600 * 2 / stats["wall_s"])
+    assert stats["cost_per_run_s"] == pytest.approx(sum(r.run_wall_s for r in rows) / 2)
+    assert stats["cost_per_run_s"] <= stats["wall_s"] / 2 + 1e-9  # one job: the runs fill the wall time
+    line = format_cost(stats, "1 jobs")
+    assert "2 runs in" in line and "runs per hour" in line and "s of a worker per run" in line
+    again = {}
+    run_sweep(CASE1, GRID, runs=1, seed=3, jobs=1, overrides=TINY, out_dir=tmp_path, stats=again)
+    assert again["ran"] == 0 and again["runs_per_hour"] is None
+    assert "nothing ran" in format_cost(again)
 
 
 def test_process_pool_gives_identical_numbers_and_survives_an_interrupt(reference, tmp_path):

@@ -681,11 +681,15 @@ def cmd_bench(args) -> int:
 
 
 def cmd_sweep(args) -> int:
-    from qbot_runtime.tools.sweep import format_sweep, parse_grid, run_sweep
+    from qbot_runtime.tools.sweep import format_cost, format_sweep, parse_grid, run_sweep
 
+    stats: dict = {}
     rows = run_sweep(args.config, parse_grid(args.grid), args.runs, seed=args.seed, jobs=args.jobs,
-                     scheduler=args.scheduler, out_dir=args.out, progress=True, overrides=args.overrides)
+                     scheduler=args.scheduler, out_dir=args.out, progress=True, overrides=args.overrides,
+                     stats=stats)
     print(format_sweep(rows))
+    where = f"Dask at {args.scheduler}" if args.scheduler else (f"{args.jobs} job{'s' if args.jobs != 1 else ''}" if args.jobs else "")
+    print(format_cost(stats, where))
     return 0
 
 

@@ -45,6 +45,7 @@ import itertools
 import json
 import math
 import os
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Iterable, Iterator
@@ -72,6 +73,7 @@ class SweepRow:
     combo: dict[str, str]
     seeds: list[int]
     robots: list[RobotSummary]
+    run_wall_s: float = math.nan  #: the mean wall time of one of its runs in its worker, s
 
     @property
     def runs(self) -> int:
@@ -308,7 +310,8 @@ def _dask(tasks: list[_Task], scheduler) -> Iterator[tuple[_Task, dict]]:
 
 def run_sweep(config_path, grid: dict[str, list], runs: int, seed: int | None = None,
               jobs: int | None = None, scheduler=None, out_dir=None,
-              progress: bool | Progress | None = None, overrides: Iterable[str] = ()) -> list[SweepRow]:
+              progress: bool | Progress | None = None, overrides: Iterable[str] = (),
+              stats: dict | None = None) -> list[SweepRow]:
     """Run every combination of ``grid`` ``runs`` times; one :class:`SweepRow` each.
 
     Parameters
@@ -334,6 +337,11 @@ def run_sweep(config_path, grid: dict[str, list], runs: int, seed: int | None = 
         each run finished by this call.
     overrides
         ``key=value`` assignments applied to every combination before the grid's.
+    stats
+        a dict this call fills with what the sweep cost: ``runs`` (all), ``ran`` (by this
+        call; the rest came from ``results.jsonl``), ``wall_s`` (of this call's runs),
+        ``runs_per_hour`` (ran / wall_s x 3600; None when nothing ran) and ``cost_per_run_s``
+        (the mean wall time of one run in its worker).
 
     Returns
     -------
@@ -375,6 +383,7 @@ def run_sweep(config_path, grid: dict[str, list], runs: int, seed: int | None = 
 
         bar = tqdm(total=total, initial=total - len(pending), unit="run", desc="sweep")
     stream = None
+    t_start = time.perf_counter()
     try:
         if pending:
             if scheduler is not None:
@@ -398,14 +407,22 @@ def run_sweep(config_path, grid: dict[str, list], runs: int, seed: int | None = 
             bar.close()
         if sink is not None:
             sink.close()
+    if stats is not None:
+        wall = time.perf_counter() - t_start
+        ran = [done[(t.label, t.seed)] for t in pending]
+        stats.update({"runs": total, "ran": len(ran), "wall_s": wall,
+                      "runs_per_hour": 3600.0 * len(ran) / wall if ran and wall > 0 else None,
+                      "cost_per_run_s": sum(r["wall_s"] for r in ran) / len(ran) if ran else None})
     return [_row(label, combo, seeds, done) for label, combo, seeds in combos]
 
 
 def _row(label: str, combo: dict, seeds: list[int], done: dict) -> SweepRow:
     recs = [done[(label, s)] for s in seeds]
     ids = recs[0]["ids"]
+    walls = [r["wall_s"] for r in recs if "wall_s" in r]
     return SweepRow(label, dict(combo), list(seeds),
-                    summarise(ids, [r["fre"] for r in recs], [r["le"] for r in recs]))
+                    summarise(ids, [r["fre"] for r in recs], [r["le"] for r in recs]),
+                    sum(walls) / len(walls) if walls else math.nan)
 
 
 # -- reporting -------------------------------------------------------------------------
@@ -416,17 +433,18 @@ def _cell(mean: float, std: float) -> str:
 
 
 def format_sweep(rows: list[SweepRow]) -> str:
-    """One line per combination: the grid values, then fre_i (%) and LE_i (m) per robot."""
+    """One line per combination: the grid values, its runs and their mean wall time each (s/run),
+    then fre_i (%) and LE_i (m) per robot."""
     if not rows:
         return "(no combinations)"
     keys = list(rows[0].combo)
     ids = [r.id for r in rows[0].robots]
-    head = [*keys, "runs"]
+    head = [*keys, "runs", "s/run"]
     for i in ids:
         head += [f"fre_{i} (%)", f"LE_{i} (m)"]
     body = []
     for row in rows:
-        cells = [row.combo.get(k, "") for k in keys] + [str(row.runs)]
+        cells = [row.combo.get(k, "") for k in keys] + [str(row.runs), f"{row.run_wall_s:.2f}"]
         by_id = {r.id: r for r in row.robots}
         for i in ids:
             r = by_id.get(i)
@@ -437,9 +455,18 @@ def format_sweep(rows: list[SweepRow]) -> str:
     return "\n".join([fmt(head)] + [fmt(b) for b in body])
 
 
+def format_cost(stats: dict, workers: str = "") -> str:
+    """The sweep's cost in one line (``stats`` of :func:`run_sweep`)."""
+    if not stats.get("ran"):
+        return f"sweep: all {stats.get('runs', 0)} runs were in the results file; nothing ran"
+    return (f"sweep: {stats['ran']} runs in {stats['wall_s']:.1f} s{(' (' + workers + ')') if workers else ''}: "
+            f"{stats['runs_per_hour']:.0f} runs per hour, {stats['cost_per_run_s']:.2f} s of a worker per run"
+            + (f" ({stats['runs'] - stats['ran']} more from the results file)" if stats['runs'] > stats['ran'] else ""))
+
+
 def rows_to_data(rows: list[SweepRow]) -> list[dict]:
     """The rows as plain data for JSON."""
-    return [{"label": r.label, "combo": r.combo, "seeds": r.seeds,
+    return [{"label": r.label, "combo": r.combo, "seeds": r.seeds, "run_wall_s": r.run_wall_s,
              "robots": [{"id": s.id, "fre_mean": s.fre_mean, "fre_std": s.fre_std,
                          "le_mean": s.le_mean, "le_std": s.le_std} for s in r.robots]}
             for r in rows]
