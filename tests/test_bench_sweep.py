@@ -48,6 +48,10 @@ def _check_bench_doc(doc: dict, pf_sizes, robot_counts):
                 "baseline_pf_us_p50", "speedup_vs_baseline", "rss_floor_mb"):
         assert _positive_finite(doc[key]), (key, doc[key])
     assert doc["speedup_vs_baseline"] == pytest.approx(doc["baseline_us_p50"] / doc["baseline_pf_us_p50"])
+    # the step's stages, in order, each a share of the step: their mean times add up to at most its mean
+    assert list(doc["step_stages"]) == ["estimation", "trigger", "control"]
+    assert all(_positive_finite(st["mean_us"]) and st["p50_us"] <= st["p99_us"] for st in doc["step_stages"].values())
+    assert sum(st["p50_us"] for st in doc["step_stages"].values()) <= doc["step_us_p99"]
     assert "world" in doc["sil_rtf"]
     for backend, per_count in doc["sil_rtf"].items():
         assert sorted(per_count, key=int) == [str(r) for r in robot_counts]

@@ -44,6 +44,7 @@ JSON document
 -------------
 ``pf_us_p50``, ``pf_us_p99``            {N: µs} (keys are strings, as JSON needs)
 ``step_us_p50``, ``step_us_p99``         µs
+``step_stages``                          {stage: {p50_us, p99_us, mean_us}} of the step (STEP_STAGES)
 ``baseline_us_p50``, ``baseline_us_p99`` µs; ``baseline_pf_us_p50`` the project's update
                                          measured alongside it
 ``speedup_vs_baseline``                  baseline median / project median, same process
@@ -241,6 +242,11 @@ def _measure_pf(spec: dict) -> dict:
     return {"us_p50": p50, "us_p99": p99, "calls": calls, "resamples": pf.resamples}
 
 
+#: the stages RobotCore.step marks: estimation = neighbours' packets, state (3)-(4) and the
+#: filter (11)-(14); trigger = links, fusion (15), leader (32), (8) and (16)-(17); control = (35), (5)-(7)
+STEP_STAGES = ("estimation", "trigger", "control")
+
+
 def _measure_step(spec: dict) -> dict:
     from qbot_runtime.algorithm.kinematics import hand_position, wheel_speeds
     from qbot_runtime.comm.packets import StateMessage
@@ -271,17 +277,25 @@ def _measure_step(spec: dict) -> dict:
                                      (k // NEIGHBOUR_EVERY) & 0xFF))
         inputs.append(TickInput(t, PoseSample(t, float(x), float(y), float(yaw)),
                                 WheelSpeeds(t, wl, wr), SignalSample(t, float(values[k])), msgs))
+    from qbot_runtime.runtime.loop import StageTimer
+
     core = RobotCore(sc, 1, rng)
+    # where a step's time goes: RobotCore marks the end of each of its stages (about 0.1 us a mark)
+    timer = StageTimer(STEP_STAGES, size=max(calls, 1))
     clock = time.perf_counter_ns
     ns = []
     for k, inp in enumerate(inputs):
+        core.timer = timer if k >= warm else None
         t0 = clock()
+        timer.begin()
         core.step(inp)
         t1 = clock()
         if k >= warm:
             ns.append(t1 - t0)
     p50, p99 = _percentiles(ns)
-    return {"us_p50": p50, "us_p99": p99, "calls": calls, "events": core.trigger.events}
+    stages = {name: {"p50_us": s["p50_us"], "p99_us": s["p99_us"], "mean_us": s["mean_us"]}
+              for name, s in timer.snapshot().items()}
+    return {"us_p50": p50, "us_p99": p99, "calls": calls, "events": core.trigger.events, "stages": stages}
 
 
 def _measure_baseline(spec: dict) -> dict:
@@ -527,6 +541,7 @@ def run_benchmarks(quick: bool = False, progress: Callable[[str], None] | None =
     r = run(f"step_{plan.step_particles}",
             {**base, "kind": "step", "particles": plan.step_particles, "calls": plan.step_calls})
     doc["step_us_p50"], doc["step_us_p99"], doc["step_particles"] = r["us_p50"], r["us_p99"], plan.step_particles
+    doc["step_stages"] = r["stages"]
     r = run(f"baseline_{plan.baseline_particles}",
             {**base, "kind": "baseline", "particles": plan.baseline_particles, "calls": plan.baseline_calls})
     doc["baseline_us_p50"], doc["baseline_us_p99"] = r["us_p50"], r["us_p99"]
@@ -582,6 +597,8 @@ def format_bench(doc: dict) -> str:
         lines.append(f"{'  N = ' + format(int(n), ','):<28}{p50:>12.1f}{doc['pf_us_p99'][n]:>12.1f}")
     lines.append(f"{'robot step, N = ' + format(doc['step_particles'], ','):<28}"
                  f"{doc['step_us_p50']:>12.1f}{doc['step_us_p99']:>12.1f}")
+    for name, st in doc.get("step_stages", {}).items():
+        lines.append(f"{'  ' + name:<28}{st['p50_us']:>12.1f}{st['p99_us']:>12.1f}   mean {st['mean_us']:.1f}")
     lines.append(f"{'paper (11)-(14), N = ' + format(doc['baseline_particles'], ','):<28}"
                  f"{doc['baseline_us_p50']:>12.1f}{doc['baseline_us_p99']:>12.1f}")
     lines.append(f"{'  project update alongside':<28}{doc['baseline_pf_us_p50']:>12.1f}"
