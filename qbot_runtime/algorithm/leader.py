@@ -13,6 +13,8 @@ with its own fused estimate (p'_s(0, t) = p'_s(i, t)).
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 
@@ -26,13 +28,20 @@ class VirtualLeader:
         self.v_max = v_max
 
     def step(self, target, dt: float) -> None:
-        """Advance by dt toward ``target`` (the fused estimate), (32) then (8)."""
-        target = np.asarray(target, float)
-        if not np.all(np.isfinite(target)):
+        """Advance by dt toward ``target`` (the fused estimate), (32) then (8).
+
+        In floats (it runs every tick): the operations of the array form, in its order.
+        """
+        tx, ty = float(target[0]), float(target[1])
+        if not (math.isfinite(tx) and math.isfinite(ty)):
             return  # no usable estimate: keep moving as before
-        v = self.gain * (target - self.x)  # (32)
-        speed = float(np.hypot(v[0], v[1]))
+        x0, x1 = float(self.x[0]), float(self.x[1])
+        v0 = self.gain * (tx - x0)  # (32)
+        v1 = self.gain * (ty - x1)
+        speed = float(np.hypot(v0, v1))  # libm's hypot, as the batch kernels'
         if speed > self.v_max:
-            v *= self.v_max / speed
-        self.v = v
-        self.x = self.x + v * dt  # (8), explicit Euler
+            k = self.v_max / speed
+            v0 *= k
+            v1 *= k
+        self.v = np.array([v0, v1])
+        self.x = np.array([x0 + v0 * dt, x1 + v1 * dt])  # (8), explicit Euler
