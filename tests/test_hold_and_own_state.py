@@ -96,8 +96,8 @@ def test_the_own_state_now_ends_the_chatter_of_a_converged_team():
 
 @pytest.mark.parametrize("hold", ["linear", "zero"])
 def test_the_per_tick_float_path_is_35_as_the_consensus_module_writes_it(hold):
-    """RobotCore's float form of (35) (the per-tick path) against consensus.formation_errors and
-    consensus_control, the transcription the equation tests hold, on the same states."""
+    """RobotCore's (35) with moved-on neighbours against consensus.formation_errors on the positions
+    moved on by hand, and the saturated control against alpha y + beta z scaled by hand."""
     from qbot_runtime.algorithm.consensus import consensus_control, formation_errors
 
     core = _core(f"trigger.hold={hold}", "consensus.u_max=3.0")  # robot 1 hosts the leader
@@ -113,6 +113,8 @@ def test_the_per_tick_float_path_is_35_as_the_consensus_module_writes_it(hold):
     ry, rz = formation_errors(x, v, core.offset, moved, (lx, lv, core.sc.leader.offset, 1.0))
     np.testing.assert_allclose(y, ry, rtol=0, atol=1e-15)
     np.testing.assert_allclose(z, rz, rtol=0, atol=1e-15)
-    u = core._control(y, z)
-    np.testing.assert_allclose(u, consensus_control(ry, rz, core.alpha, core.beta, 3.0), rtol=0, atol=1e-14)
+    u = consensus_control(y, z, core.alpha, core.beta, core.sc.consensus.u_max)
+    raw = core.alpha * np.asarray(ry) + core.beta * np.asarray(rz)
+    assert np.hypot(*raw) > 3.0
+    np.testing.assert_allclose(u, raw * (3.0 / np.hypot(*raw)), rtol=0, atol=1e-14)
     assert np.hypot(*u) == pytest.approx(3.0)  # saturated

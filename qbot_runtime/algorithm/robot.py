@@ -32,6 +32,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from qbot_runtime.config.scenario import Scenario
+from qbot_runtime.algorithm.consensus import consensus_control, formation_errors
 from qbot_runtime.algorithm.fusion import fuse_by_spread, fuse_robot
 from qbot_runtime.algorithm.event_trigger import EventTrigger
 from qbot_runtime.algorithm.graph import leader_matrix, spectral_norm
@@ -234,7 +235,7 @@ class RobotCore:
         if fire:
             self.x_hat, self.v_hat = x_i.copy(), v_i.copy()
             self.leader_hat = (lx.copy(), lv.copy())
-            self.y, self.z = self._formation_errors(linked, t)
+            self.y, self.z = self._formation_errors(linked, t, (x_i, v_i, lx, lv))  # at t_s
             own_share = self.sc.fusion.share == "own"
             share = p_s if own_share else fused
             broadcast = StateMessage(self.id, t, (float(x_i[0]), float(x_i[1])),
@@ -247,13 +248,14 @@ class RobotCore:
 
         if self.timer is not None:
             self.timer.mark("trigger")
-        if self._own_current:  # (35) with the robot's (and its leader's) state now, every tick
-            y, z = self._formation_errors(linked, t, (x_i, v_i, lx, lv))
-            self.u = self._control(y, z)
-            self._u_dirty = False
-        elif self._u_dirty or self._hold_linear:  # (35) on the last broadcast states
-            y, z = (self.y, self.z) if fire else self._formation_errors(linked, t)
-            self.u = self._control(y, z)
+        if self._own_current or self._u_dirty or self._hold_linear:
+            if self._own_current:  # (35) with the robot's (and its leader's) state now, every tick
+                y, z = self._formation_errors(linked, t, (x_i, v_i, lx, lv))
+            elif fire:  # (35) on the last broadcast states: those just stored
+                y, z = self.y, self.z
+            else:  # the last broadcast states as the neighbours take them (the trigger's reference)
+                y, z = self._formation_errors(linked, t, (x_ref, self.v_hat, l_ref, self.leader_hat[1]))
+            self.u = consensus_control(y, z, self.alpha, self.beta, self.sc.consensus.u_max)
             self._u_dirty = False
 
         self.state = s
@@ -300,50 +302,17 @@ class RobotCore:
         h = min(t - self.trigger.last_event, self._horizon)
         return self.x_hat + self.v_hat * h, self.leader_hat[0] + self.leader_hat[1] * h
 
-    def _formation_errors(self, linked: list[NeighbourEntry], t: float, now=None):
-        """y_i, z_i of (35) (consensus.formation_errors, in floats: the per-tick path) on the
-        neighbours' last states (moved on with ``trigger.hold: linear``) and the robot's own: its
-        last broadcast one, or ``now`` = (x_i, v_i, x_0, v_0). The sums run in the batch
-        world's order (neighbours by id, then the leader)."""
-        if now is None:
-            x_ref, l_ref = self._own_reference(t)
-            xo, vo, lx, lv = x_ref, self.v_hat, l_ref, self.leader_hat[1]
+    def _formation_errors(self, linked: list[NeighbourEntry], t: float, own):
+        """y_i, z_i of (35) on the neighbours' last states (moved on with ``trigger.hold: linear``)
+        and ``own`` = (x_i, v_i, x_0, v_0), the robot's and its leader's as the caller takes them."""
+        if self._hold_linear:
+            nb = []
+            for n in linked:
+                h = min(t - n.state_received, self._horizon)
+                (px, py), vel = n.msg.position, n.msg.velocity
+                nb.append(((px + vel[0] * h, py + vel[1] * h), vel, self.offsets[n.sender], 1.0))
         else:
-            xo, vo, lx, lv = now
-        v0, v1 = float(vo[0]), float(vo[1])
-        ox = float(xo[0]) - self.offset[0]
-        oy = float(xo[1]) - self.offset[1]
-        y0 = y1 = z0 = z1 = 0.0
-        linear, horizon, offsets = self._hold_linear, self._horizon, self.offsets
-        for n in linked:
-            (p0, p1), (w0, w1) = n.msg.position, n.msg.velocity
-            if linear:
-                h = min(t - n.state_received, horizon)
-                p0 = p0 + w0 * h
-                p1 = p1 + w1 * h
-            d = offsets[n.sender]
-            y0 += (p0 - d[0]) - ox
-            y1 += (p1 - d[1]) - oy
-            z0 += w0 - v0
-            z1 += w1 - v1
-        if self.informed:
-            d = self.sc.leader.offset
-            y0 += (float(lx[0]) - d[0]) - ox
-            y1 += (float(lx[1]) - d[1]) - oy
-            z0 += float(lv[0]) - v0
-            z1 += float(lv[1]) - v1
-        return (y0, y1), (z0, z1)
-
-    def _control(self, y, z) -> np.ndarray:
-        """(35) as alpha y_i + beta z_i, saturated at u_max (consensus.consensus_control in floats)."""
-        u0 = self.alpha * y[0] + self.beta * z[0]
-        u1 = self.alpha * y[1] + self.beta * z[1]
-        n = float(np.hypot(u0, u1))  # libm's hypot, as the batch kernels'
-        if not math.isfinite(n):
-            return np.zeros(2)  # a non-finite state never becomes a command
-        u_max = self.sc.consensus.u_max
-        if n > u_max:
-            k = u_max / n
-            u0 *= k
-            u1 *= k
-        return np.array([u0, u1])
+            nb = [(n.msg.position, n.msg.velocity, self.offsets[n.sender], 1.0) for n in linked]
+        x, v, lx, lv = own
+        leader = (lx, lv, self.sc.leader.offset, 1.0) if self.informed else None
+        return formation_errors(x, v, self.offset, nb, leader)

@@ -17,7 +17,6 @@ Pure computation, no I/O, no clock of its own: every method that needs the time 
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 from qbot_runtime.comm.packets import StateMessage
@@ -33,16 +32,12 @@ class NeighbourEntry:
     sender: int
     msg: StateMessage  #: newest message (by sequence number)
     received: float  #: receive time of ``msg`` or of a duplicate of it, s (expiry counts from it)
+    state_received: float  #: receive time of ``msg`` itself (a duplicate leaves it), s
     packets: int = 1  #: packets received, duplicates and late ones included
     lost: int = 0  #: packets missing from the sequence
     duplicates: int = 0
     late: int = 0  #: packets that arrived after a newer one
     resyncs: int = 0  #: newer states after a sequence jump of 128 or more (a long silence)
-    state_received: float = math.nan  #: receive time of ``msg`` itself (a duplicate leaves it), s
-
-    def __post_init__(self):
-        if math.isnan(self.state_received):
-            self.state_received = self.received
 
     def age(self, now: float) -> float:
         """Seconds since ``msg`` arrived."""
@@ -84,7 +79,7 @@ class NeighbourTable:
             self.expired += 1
             entry = None
         if entry is None:
-            entry = self._entries[msg.sender] = NeighbourEntry(msg.sender, msg, now)
+            entry = self._entries[msg.sender] = NeighbourEntry(msg.sender, msg, now, now)
             return entry
         entry.packets += 1
         step = (msg.seq - entry.msg.seq) % _SEQ_MOD

@@ -2,7 +2,8 @@
 
 One :class:`StateMessage` per radio frame: sender id, sender time, hand position x_i and
 velocity v_i at the event, the source estimate, the sender's event counter, the link
-sequence number and the spread of the sender's particle cloud (what the fusion weighs by). On the air it is the MAVLink 2 message QBOT_STATE of the project dialect
+sequence number and the spread of the sender's particle cloud (what the fusion weighs by).
+On the air it is the MAVLink 2 message QBOT_STATE of the project dialect
 (:mod:`qbot_runtime.comm.mavlink_codec`), signed.
 """
 

@@ -713,31 +713,20 @@ def act(t, team, tab, rob, out):
             sendable[i] = ok
             seq[i] = (seq[i] + 1) & 0xFF
             dirty[i] = True
-        if own_current:  # (35) with the robot's (and its leader's) state now, every tick
-            _formation(i, t, linked, rpos, rvel, rstate_t, linear, horizon, order, offsets, informed,
-                       xi0, xi1, vi0, vi1, lx0, lx1, lv0, lv1, leader_offset, tmp)
-        elif (dirty[i] or linear) and not f:  # (35) on the last broadcast states
-            if linear:
-                h = min(t - last_event[i], horizon)
-                _formation(i, t, linked, rpos, rvel, rstate_t, linear, horizon, order, offsets, informed,
-                           xhat[i, 0] + vhat[i, 0] * h, xhat[i, 1] + vhat[i, 1] * h, vhat[i, 0], vhat[i, 1],
-                           lhx[i, 0] + lhv[i, 0] * h, lhx[i, 1] + lhv[i, 1] * h, lhv[i, 0], lhv[i, 1],
-                           leader_offset, tmp)
-            else:
-                _formation(i, t, linked, rpos, rvel, rstate_t, linear, horizon, order, offsets, informed,
-                           xhat[i, 0], xhat[i, 1], vhat[i, 0], vhat[i, 1],
-                           lhx[i, 0], lhx[i, 1], lhv[i, 0], lhv[i, 1], leader_offset, tmp)
         if own_current or dirty[i] or linear:
-            if own_current or not f:
-                y0 = tmp[0]
-                y1 = tmp[1]
-                z0 = tmp[2]
-                z1 = tmp[3]
-            else:
-                y0 = yz[i, 0]
-                y1 = yz[i, 1]
-                z0 = yz[i, 2]
-                z1 = yz[i, 3]
+            if own_current:  # (35) with the robot's (and its leader's) state now, every tick
+                _formation(i, t, linked, rpos, rvel, rstate_t, linear, horizon, order, offsets, informed,
+                           xi0, xi1, vi0, vi1, lx0, lx1, lv0, lv1, leader_offset, tmp)
+            elif f:  # (35) on the last broadcast states: those just stored
+                for c in range(4):
+                    tmp[c] = yz[i, c]
+            else:  # the last broadcast states as the neighbours take them (the trigger's reference)
+                _formation(i, t, linked, rpos, rvel, rstate_t, linear, horizon, order, offsets, informed,
+                           rx0, rx1, vhat[i, 0], vhat[i, 1], rl0, rl1, lhv[i, 0], lhv[i, 1], leader_offset, tmp)
+            y0 = tmp[0]
+            y1 = tmp[1]
+            z0 = tmp[2]
+            z1 = tmp[3]
             u0 = alpha * y0 + beta * z0
             u1 = alpha * y1 + beta * z1
             nrm = math.hypot(u0, u1)
