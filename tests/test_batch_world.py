@@ -225,3 +225,30 @@ def test_supported_scenarios():
     assert supports(short_case1("mocap.rate=2000", "sensor.rate=4000", "radio.latency=0.003"))[0]
     with pytest.raises(ConfigError):
         BatchWorld(short_case1(), 0, noise_streams="fast")
+
+
+def test_view_matrix_is_the_leader_matrix_robotcore_builds():
+    """The compiled builder of a view's M gives the very floats of leader_matrix on the same
+    view: the robot first, adjacent to all it hears, then the linked robots by id."""
+    from qbot_runtime.algorithm.graph import leader_matrix
+    from sim_backend.batch import batch_kernels as K
+
+    rng = np.random.default_rng(11)
+    n = 9
+    order = np.argsort(rng.permutation(n), kind="stable").astype(np.int64)
+    out = np.full((n + 1, n + 1), np.nan)
+    for _ in range(50):
+        linked = rng.random((n, n)) < 0.5
+        adj = rng.random((n, n, n)) < 0.5
+        adj = adj | adj.transpose(0, 2, 1)
+        informed = rng.random(n) < 0.4
+        i = int(rng.integers(n))
+        linked[i, i] = False
+        k = K.view_matrix(i, linked, adj, informed, order, out)
+        lk = [int(j) for j in order if linked[i, j]]
+        a = np.ones((len(lk) + 1, len(lk) + 1))
+        a[1:, 1:] = adj[i][np.ix_(lk, lk)]
+        np.fill_diagonal(a, 0.0)
+        b = [float(informed[i])] + [float(informed[j]) for j in lk]
+        assert k == len(lk) + 1
+        assert out[:k, :k].tobytes() == leader_matrix(a, b).tobytes()

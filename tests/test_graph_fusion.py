@@ -28,6 +28,22 @@ def test_leader_matrix_and_norm():
     assert spectral_norm(leader_matrix(a, [1, 1, 1])) == pytest.approx(4.0)
 
 
+def test_spectral_norm_is_the_largest_singular_value():
+    """The symmetric path (eigenvalues) agrees with the SVD on random views, leader links and
+    all, and on symmetric matrices with negative eigenvalues; others take the SVD."""
+    rng = np.random.default_rng(5)
+    for k in (1, 2, 5, 17, 40):
+        for _ in range(5):
+            a = adjacency_by_range(rng.uniform(0.0, 8.0, (k, 2)), 5.0)
+            M = leader_matrix(a, (rng.random(k) < 0.3).astype(float))
+            assert spectral_norm(M) == pytest.approx(np.linalg.svd(M, compute_uv=False)[0], rel=1e-13)
+    S = np.array([[1.0, 2.0], [2.0, -2.0]])  # eigenvalues 2 and -3: the norm is 3
+    assert spectral_norm(S) == pytest.approx(3.0, rel=1e-14)
+    N = np.array([[0.0, 2.0], [0.0, 0.0]])  # not symmetric: eigenvalues 0, norm 2
+    assert spectral_norm(N) == pytest.approx(2.0, rel=1e-14)
+    assert spectral_norm(np.zeros((0, 0))) == 0.0
+
+
 def test_adjacency_by_range():
     pos = np.array([[0, 0], [3, 0], [7, 0]])
     a = adjacency_by_range(pos, 5.0)

@@ -6,7 +6,7 @@ import numba
 import numpy as np
 import pytest
 
-from qbot_runtime.algorithm.vmath import exp_weight, generator_addresses, next_double, vlog
+from qbot_runtime.algorithm.vmath import draw_source, exp_weight, fill_uniform, generator_addresses, next_double, vlog
 
 _FLAGS = dict(error_model="numpy", fastmath={"contract"})  # the particle filter's flags
 
@@ -27,6 +27,11 @@ def _exps(v, out):
 def _draws(fn, state, out):
     for m in range(out.shape[0]):
         out[m] = next_double(fn, state)
+
+
+@numba.njit
+def _fill(fn, state, out):
+    fill_uniform(fn, state, out)
 
 
 def _ulps(got, want):
@@ -79,6 +84,27 @@ def test_compiled_draws_are_the_generators_own(bitgen):
     np.testing.assert_array_equal(a.standard_normal(7), b.standard_normal(7))
     _draws(fn, state, got[:5])
     np.testing.assert_array_equal(got[:5], b.random(5))
+
+
+@pytest.mark.parametrize("bitgen", [np.random.PCG64, np.random.SFC64, np.random.MT19937])
+def test_the_inline_pcg64_draws_are_the_generators_own(bitgen):
+    """fill_uniform steps a PCG64 itself (four states at a time) and calls any other bit
+    generator: either way Generator.random's numbers, for every length (the four-at-a-time
+    loop and its tail), and the generator goes on from where the kernel left it."""
+    a = np.random.Generator(bitgen(2026))
+    b = np.random.Generator(bitgen(2026))
+    fn, state = draw_source(a)
+    assert (fn == 0) == (bitgen is np.random.PCG64)  # inline exactly for numpy's PCG64
+    for n in (0, 1, 3, 4, 5, 7, 8, 9, 1000, 1003):
+        got = np.empty(n)
+        _fill(fn, state, got)
+        np.testing.assert_array_equal(got, b.random(n))
+    assert a.random() == b.random()
+    np.testing.assert_array_equal(a.standard_normal(5), b.standard_normal(5))
+    a.bit_generator.state = np.random.Generator(bitgen(7)).bit_generator.state  # a state set anew
+    got = np.empty(9)
+    _fill(fn, state, got)
+    np.testing.assert_array_equal(got, np.random.Generator(bitgen(7)).random(9))
 
 
 def test_a_cached_kernel_is_compiled_again_when_a_module_it_inlines_changes(tmp_path):

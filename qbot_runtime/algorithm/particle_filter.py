@@ -34,7 +34,7 @@ from qbot_runtime.algorithm.resampling import RESAMPLERS
 from qbot_runtime.algorithm.signal_model import SignalModel, draw_noise
 
 if HAVE_NUMBA:
-    from qbot_runtime.algorithm.vmath import generator_addresses
+    from qbot_runtime.algorithm.vmath import draw_source
 
 
 class ParticleFilter:
@@ -63,7 +63,7 @@ class ParticleFilter:
         self.R = cfg.noise_variance
         self.use_numba = use_numba and HAVE_NUMBA
         # the compiled kernel draws (11)'s uniform noise straight from this generator
-        self._draw = generator_addresses(rng) if self.use_numba else None
+        self._draw = draw_source(rng) if self.use_numba else None
         self._resample = RESAMPLERS[cfg.resampler]
         self._rough = cfg.roughening / math.sqrt(self.n)
         # particles stored as two contiguous rows (x, y) for the kernels; .particles is (N, 2)
@@ -92,7 +92,7 @@ class ParticleFilter:
     def __setstate__(self, state: dict) -> None:
         self.__dict__.update(state)
         self.use_numba = self.use_numba and HAVE_NUMBA  # unpickled where numba is missing
-        self._draw = generator_addresses(self.rng) if self.use_numba else None
+        self._draw = draw_source(self.rng) if self.use_numba else None
 
     @property
     def particles(self) -> np.ndarray:

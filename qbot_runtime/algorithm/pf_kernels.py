@@ -57,13 +57,13 @@ except ImportError:  # pragma: no cover
 _FUSED = dict(cache=True, nogil=True, error_model="numpy", fastmath={"contract"})
 
 if HAVE_NUMBA:
-    from qbot_runtime.algorithm.vmath import exp_weight, next_double, vlog
+    from qbot_runtime.algorithm.vmath import exp_weight, fill_uniform, vlog
 
     @numba.njit(inline="always")
     def draw_uniform(fn, state, out):
-        """out[m] = the bit generator's next double on [0, 1) (``Generator.random``'s draws)."""
-        for m in range(out.shape[0]):
-            out[m] = next_double(fn, state)
+        """out[m] = the bit generator's next double on [0, 1) (``Generator.random``'s draws),
+        from :func:`qbot_runtime.algorithm.vmath.draw_source`'s (fn, state)."""
+        fill_uniform(fn, state, out)
 
     @numba.njit(inline="always")
     def weigh_row(px, py, x, y, noise, scale, reading, offset, half_slope, min_d2, inv2r, log_w, weights):
@@ -255,8 +255,8 @@ def update_in_place(px, py, x, y, noise, reading, offset, half_slope, min_d2, R,
     """One weighting step in place; returns ``(S, Q, Ex, Ey, Er)`` of the sums (Er = sum w (x^2 + y^2)),
     or None if degenerate.
 
-    The rand term of (11) is ``scale * noise``. With ``draw = (fn, state)`` (the addresses
-    of :func:`qbot_runtime.algorithm.vmath.generator_addresses`) the compiled form first fills
+    The rand term of (11) is ``scale * noise``. With ``draw = (fn, state)`` (from
+    :func:`qbot_runtime.algorithm.vmath.draw_source`) the compiled form first fills
     ``noise`` with the generator's uniform draws, as ``Generator.random(out=noise)`` would.
     ``log_w`` is shifted so its maximum is 0; ``weights`` holds exp(log_w) unnormalised;
     ``tmp`` is a (2, N) scratch buffer used by the numpy form.

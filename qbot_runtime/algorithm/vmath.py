@@ -27,6 +27,16 @@ Draws: :func:`next_double` calls a numpy bit generator's own ``next_double`` thr
 addresses of its public ``ctypes`` interface, so a compiled loop draws exactly the numbers
 ``Generator.random`` would have drawn, in the same order, from the same state (which it
 advances): no per-call overhead, and rows of many generators in one kernel.
+
+For numpy's default bit generator, PCG64 (O'Neill 2014: a 128-bit LCG, state' = a state + c,
+output XSL-RR, a double from its top 53 bits), :func:`fill_uniform` steps the state itself
+instead of calling it: the same numbers, about half the time (the call stops the loop around
+it and each step waits on the last one's 128-bit multiply). It runs four steps at once, on
+the states s_{k+1}..s_{k+4} advanced by four at a time (s_{k+4} = a^4 s_k + c (1 + a + a^2 +
+a^3)), so the four multiplies do not wait on each other and the draws keep their order.
+:func:`draw_source` checks, for each generator, that the state it will step lies where this
+numpy build keeps it (the 128-bit words compared with ``bit_generator.state``), and falls back
+to the call for any other bit generator or layout.
 """
 
 from __future__ import annotations
@@ -68,6 +78,132 @@ def next_double(typingctx, fn, state):
         s = builder.inttoptr(args[1], voidp)
         return builder.call(f, [s])
     return types.float64(types.uint64, types.uint64), codegen
+
+
+@intrinsic
+def load_u64(typingctx, addr, idx):
+    """The uint64 at ``addr + 8 idx``."""
+    def codegen(context, builder, signature, args):
+        i64 = ir.IntType(64)
+        ptr = builder.inttoptr(args[0], i64.as_pointer())
+        return builder.load(builder.gep(ptr, [args[1]]))
+    return types.uint64(types.uint64, types.int64), codegen
+
+
+@intrinsic
+def store_u64(typingctx, addr, idx, value):
+    """Write the uint64 ``value`` at ``addr + 8 idx``."""
+    def codegen(context, builder, signature, args):
+        i64 = ir.IntType(64)
+        ptr = builder.inttoptr(args[0], i64.as_pointer())
+        builder.store(args[2], builder.gep(ptr, [args[1]]))
+        return context.get_dummy_value()
+    return types.none(types.uint64, types.int64, types.uint64), codegen
+
+
+@intrinsic
+def muladd128(typingctx, ahi, alo, bhi, blo, chi, clo):
+    """(a b + c) mod 2^128 of 128-bit numbers given as (high, low) uint64 words."""
+    def codegen(context, builder, signature, args):
+        i128 = ir.IntType(128)
+
+        def join(hi, lo):
+            return builder.or_(builder.shl(builder.zext(hi, i128), ir.Constant(i128, 64)), builder.zext(lo, i128))
+
+        r = builder.add(builder.mul(join(args[0], args[1]), join(args[2], args[3])), join(args[4], args[5]))
+        hi = builder.trunc(builder.lshr(r, ir.Constant(i128, 64)), ir.IntType(64))
+        lo = builder.trunc(r, ir.IntType(64))
+        return context.make_tuple(builder, signature.return_type, [hi, lo])
+    u = types.uint64
+    return types.UniTuple(u, 2)(u, u, u, u, u, u), codegen
+
+
+_MASK64 = (1 << 64) - 1
+_MASK128 = (1 << 128) - 1
+#: PCG64's multiplier (PCG_DEFAULT_MULTIPLIER_128), a^4 and 1 + a + a^2 + a^3, mod 2^128
+_PCG_A = 0x2360ED051FC65DA44385DF649FCCF645
+_PCG_A4 = pow(_PCG_A, 4, 1 << 128)
+_PCG_S4 = (1 + _PCG_A + _PCG_A * _PCG_A + _PCG_A * _PCG_A * _PCG_A) & _MASK128
+_A_HI, _A_LO = np.uint64(_PCG_A >> 64), np.uint64(_PCG_A & _MASK64)
+_A4_HI, _A4_LO = np.uint64(_PCG_A4 >> 64), np.uint64(_PCG_A4 & _MASK64)
+_S4_HI, _S4_LO = np.uint64(_PCG_S4 >> 64), np.uint64(_PCG_S4 & _MASK64)
+_U58, _U11, _U63, _U64 = np.uint64(58), np.uint64(11), np.uint64(63), np.uint64(64)
+_U0 = np.uint64(0)
+
+
+@numba.njit(inline="always")
+def _pcg_double(hi, lo):
+    """XSL-RR output of a PCG64 state, as numpy's next_double: (out >> 11) 2^-53."""
+    x = hi ^ lo
+    r = hi >> _U58
+    v = (x >> r) | (x << ((_U64 - r) & _U63))
+    return float(np.int64(v >> _U11)) * (1.0 / 9007199254740992.0)
+
+
+@numba.njit(inline="always")
+def fill_uniform(fn, state, out):
+    """out[m] = the next double on [0, 1) of a generator from :func:`draw_source`.
+
+    ``fn`` 0: ``state`` is a PCG64 state (128-bit state, then increment, low word first),
+    stepped here; else ``fn(state)`` is called for every draw (:func:`next_double`).
+    """
+    n = out.shape[0]
+    if fn != _U0:
+        for m in range(n):
+            out[m] = next_double(fn, state)
+        return
+    hi, lo = load_u64(state, 1), load_u64(state, 0)
+    ihi, ilo = load_u64(state, 3), load_u64(state, 2)
+    full = n - n % 4
+    if full:
+        ch, cl = muladd128(ihi, ilo, _S4_HI, _S4_LO, _U0, _U0)  # c (1 + a + a^2 + a^3)
+        h0, l0 = muladd128(hi, lo, _A_HI, _A_LO, ihi, ilo)
+        h1, l1 = muladd128(h0, l0, _A_HI, _A_LO, ihi, ilo)
+        h2, l2 = muladd128(h1, l1, _A_HI, _A_LO, ihi, ilo)
+        h3, l3 = muladd128(h2, l2, _A_HI, _A_LO, ihi, ilo)
+        for m in range(0, full - 4, 4):
+            out[m] = _pcg_double(h0, l0)
+            out[m + 1] = _pcg_double(h1, l1)
+            out[m + 2] = _pcg_double(h2, l2)
+            out[m + 3] = _pcg_double(h3, l3)
+            h0, l0 = muladd128(h0, l0, _A4_HI, _A4_LO, ch, cl)
+            h1, l1 = muladd128(h1, l1, _A4_HI, _A4_LO, ch, cl)
+            h2, l2 = muladd128(h2, l2, _A4_HI, _A4_LO, ch, cl)
+            h3, l3 = muladd128(h3, l3, _A4_HI, _A4_LO, ch, cl)
+        out[full - 4] = _pcg_double(h0, l0)
+        out[full - 3] = _pcg_double(h1, l1)
+        out[full - 2] = _pcg_double(h2, l2)
+        out[full - 1] = _pcg_double(h3, l3)
+        hi, lo = h3, l3
+    for m in range(full, n):
+        hi, lo = muladd128(hi, lo, _A_HI, _A_LO, ihi, ilo)
+        out[m] = _pcg_double(hi, lo)
+    store_u64(state, 0, lo)
+    store_u64(state, 1, hi)
+
+
+def _pcg64_state_address(rng: np.random.Generator) -> int:
+    """Where ``rng``'s PCG64 keeps its 128-bit state and increment, or 0 if it is not a
+    PCG64 or this numpy build lays them out otherwise than :func:`fill_uniform` reads them."""
+    bg = rng.bit_generator
+    if type(bg) is not np.random.PCG64:
+        return 0
+    try:
+        st = bg.state["state"]
+        addr = ctypes.c_uint64.from_address(int(bg.ctypes.state_address)).value  # pcg64_state.pcg_state
+        words = (ctypes.c_uint64 * 4).from_address(addr)
+    except (KeyError, TypeError, ValueError, AttributeError):  # pragma: no cover - other numpy
+        return 0
+    if (words[1] << 64 | words[0]) != st["state"] or (words[3] << 64 | words[2]) != st["inc"]:
+        return 0  # pragma: no cover - a build with the emulated 128-bit type (high word first)
+    return int(addr)
+
+
+def draw_source(rng: np.random.Generator) -> tuple[int, int]:
+    """(fn, state) for :func:`fill_uniform`: (0, the PCG64 state) where it can be stepped
+    inline, else :func:`generator_addresses`. The same rules of use as the latter."""
+    addr = _pcg64_state_address(rng)
+    return (0, addr) if addr else generator_addresses(rng)
 
 
 def generator_addresses(rng: np.random.Generator) -> tuple[int, int]:

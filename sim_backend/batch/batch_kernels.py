@@ -329,6 +329,46 @@ def view_keys(rows, linked, view_adj, informed, order, out):
                     bit += 1
 
 
+@_jit
+def view_matrix(i, linked, view_adj, informed, order, out):
+    """M = L + diag(a_i0) of robot i's view into ``out[:k, :k]``; returns k.
+
+    The matrix RobotCore._m_norm builds with ``leader_matrix``: the robot itself first,
+    adjacent to every linked robot, then the linked robots by id with a_jk as i heard their
+    positions; the degrees are sums of ones, so the entries are the same floats.
+    """
+    n = linked.shape[0]
+    k = 1
+    for jj in range(n):
+        j = order[jj]
+        if linked[i, j]:
+            out[0, k] = -1.0
+            out[k, 0] = -1.0
+            k += 1
+    out[0, 0] = float(k - 1) + (1.0 if informed[i] else 0.0)
+    r = 1
+    for jj in range(n):
+        j = order[jj]
+        if not linked[i, j]:
+            continue
+        deg = 1.0
+        c = 1
+        for kk in range(n):
+            q = order[kk]
+            if not linked[i, q]:
+                continue
+            if q != j:
+                if view_adj[i, j, q]:
+                    out[r, c] = -1.0
+                    deg += 1.0
+                else:
+                    out[r, c] = 0.0
+            c += 1
+        out[r, r] = deg + (1.0 if informed[j] else 0.0)
+        r += 1
+    return k
+
+
 # -- state estimate -------------------------------------------------------------------------------
 @_jit
 def sense(body, prm, state, hand, hvel):

@@ -41,8 +41,8 @@ k's particle filter, mocap and sensor generators, then the channel's), and each 
 used for the same draws in the same order as World uses it. With ``noise_streams="per_robot"``
 (the default) the rand term of (11) is drawn row by row from each robot's own generator, so a
 BatchWorld run repeats World's run number for number: uniform draws are made inside the
-compiled row kernel from the generator's own state (:func:`qbot_runtime.algorithm.vmath.next_double`,
-PCG64 about 2.3 ns a double, no per-call overhead), gaussian ones by numpy row by row.
+compiled row kernel from the generator's own state (:func:`qbot_runtime.algorithm.vmath.fill_uniform`:
+a PCG64 stepped inline, others called through their ``next_double``), gaussian ones by numpy row by row.
 Which thread computes a row changes no draw and no number. ``noise_streams="batch"`` draws
 the whole (n, N) block in one call from one extra generator, an SFC64 (about 1.5 ns a
 double): reproducible, but a different run from World's.
@@ -77,11 +77,11 @@ import numpy as np
 from qbot_runtime.config.scenario import Scenario
 from qbot_runtime.errors import ConfigError
 from qbot_runtime.algorithm.event_trigger import communication_frequency
-from qbot_runtime.algorithm.graph import leader_matrix, spectral_norm
+from qbot_runtime.algorithm.graph import spectral_norm
 from qbot_runtime.algorithm.pf_kernels import cloud_spread, gather, jitter, reseed_indexes, resample_systematic
 from qbot_runtime.algorithm.resampling import RESAMPLERS
 from qbot_runtime.algorithm.signal_model import SignalModel
-from qbot_runtime.algorithm.vmath import generator_addresses
+from qbot_runtime.algorithm.vmath import draw_source
 
 from sim_backend.batch import batch_kernels as K
 from sim_backend.batch.row_threads import RowThreads
@@ -253,7 +253,7 @@ class BatchWorld:
         self._sums = np.empty((n, 5))
         self._d2 = np.empty(n)
         self._readings = np.empty(n)
-        addresses = np.array([generator_addresses(rng) for rng in self.pf_rngs], np.uint64).reshape(n, 2)
+        addresses = np.array([draw_source(rng) for rng in self.pf_rngs], np.uint64).reshape(n, 2)
         self._draw_fn = addresses[:, 0].copy()  #: each robot's generator, drawn from in the kernel
         self._draw_state = addresses[:, 1].copy()
         self._noise_scale = 0.0 if pfc.predict_noise == "none" else math.sqrt(self.R)
@@ -321,9 +321,10 @@ class BatchWorld:
         self.view_adj = np.zeros((n, n, n), bool)  #: [r, j, k]: j, k within range as r heard them
         self.view_budget = np.full(n, -1.0)  #: slack of r's view at its last evaluation (receive)
         self.view_moved = np.zeros(n)  #: path of r's view's positions since then
-        self._m_cache: dict[bytes, float] = {}  #: World's signature (a, b) -> ||M||
+        self._m_cache: dict[bytes, float] = {}  #: M of a view (its bytes) -> ||M||
         self._view_cache: dict[bytes, float] = {}  #: view_keys key -> ||M||
         self._keys = np.zeros((n, (1 + n + n * (n - 1) // 2 + 7) // 8), np.uint8)
+        self._view_m = np.zeros((n + 1, n + 1))  #: scratch for one view's M
         self.m_computed = 0  #: spectral norms computed (cache misses)
 
         # the channel: packets of this tick, and a ring of D slots of packets in flight
@@ -492,17 +493,13 @@ class BatchWorld:
         self.view_changed[rows] = False
 
     def _view_norm(self, i: int) -> float:
-        """||M|| of robot i's view built as RobotCore._m_norm builds it (itself, then by id)."""
-        lk = self.order[self.linked[i, self.order]]
-        k = len(lk) + 1
-        a = np.ones((k, k))
-        a[1:, 1:] = self.view_adj[i][np.ix_(lk, lk)]
-        np.fill_diagonal(a, 0.0)
-        b = [1.0 if self.informed[i] else 0.0] + [1.0 if self.informed[j] else 0.0 for j in lk]
-        sig = a.tobytes() + bytes(int(v) for v in b)
+        """||M|| of robot i's view, M built as RobotCore._m_norm builds it (itself, then by id)."""
+        k = K.view_matrix(i, self.linked, self.view_adj, self.informed, self.order, self._view_m)
+        m = self._view_m[:k, :k]
+        sig = m.tobytes()  # M fixes (a, b): its off-diagonal is -a, its diagonal degree + b
         val = self._m_cache.get(sig)
         if val is None:
-            val = self._m_cache[sig] = spectral_norm(leader_matrix(a, b))
+            val = self._m_cache[sig] = spectral_norm(m.copy())
             self.m_computed += 1
         return val
 
