@@ -32,7 +32,7 @@ GRID = {"trigger.floor": ["0.5", "2.0"], "consensus.alpha": ["17"]}
 
 TINY_SIZES = ["pf_particles=64,256", "pf_calls=20", "min_calls=10", "step_particles=128", "step_calls=20",
               "baseline_particles=128", "baseline_calls=10", "warmup_calls=3",
-              "sil=2x64x0.005,3x64x0.005", "sil_warmup_steps=2"]
+              "sil=2x64x0.005,3x64x0.005", "scale=5x64x0.005", "sil_warmup_steps=2"]
 
 
 def _positive_finite(v) -> bool:
@@ -40,7 +40,7 @@ def _positive_finite(v) -> bool:
 
 
 # -- benchmarks ----------------------------------------------------------------------------
-def _check_bench_doc(doc: dict, pf_sizes, robot_counts):
+def _check_bench_doc(doc: dict, pf_sizes, robot_counts, scale=()):
     for key in ("pf_us_p50", "pf_us_p99"):
         assert sorted(doc[key], key=int) == [str(n) for n in pf_sizes]
         assert all(_positive_finite(v) for v in doc[key].values()), doc[key]
@@ -54,10 +54,19 @@ def _check_bench_doc(doc: dict, pf_sizes, robot_counts):
     assert sum(st["p50_us"] for st in doc["step_stages"].values()) <= doc["step_us_p99"]
     assert "world" in doc["sil_rtf"]
     for backend, per_count in doc["sil_rtf"].items():
-        assert sorted(per_count, key=int) == [str(r) for r in robot_counts]
+        # the scale cases (larger teams) run on the one-thread batch world only
+        extra = [c.robots for c in scale] if backend == "batch_world_1core" else []
+        assert sorted(per_count, key=int) == [str(r) for r in sorted(robot_counts + extra)]
         assert all(_positive_finite(v) for v in per_count.values())
         assert all(_positive_finite(v) for v in doc["sil_us_per_tick"][backend].values())
-    assert len(doc["sil_cases"]) == len(robot_counts) * len(doc["sil_rtf"])
+    assert len(doc["sil_cases"]) == len(robot_counts) * len(doc["sil_rtf"]) + len(scale) * ("batch_world_1core" in doc["sil_rtf"])
+    for case in doc["sil_cases"]:  # each says how many threads it ran on, and why
+        assert 1 <= case["threads_used"] <= case["threads"] and case["thread_note"].startswith(f"{case['threads_used']} thread")
+    lin = doc["sil_linearity"]
+    if "batch_world_1core" in doc["sil_rtf"]:
+        per = lin["ns_per_robot_particle"]
+        assert all(_positive_finite(v) for v in per.values()) and len(per) >= 2
+        assert lin["largest_over_smallest"] == pytest.approx(per[str(lin["largest_robots"])] / per[str(lin["smallest_robots"])])
     for case in doc["sil_cases"]:
         assert case["steps"] >= 1 and case["sim_s"] == pytest.approx(case["steps"] * case["dt"])
         assert case["rtf"] == pytest.approx(case["sim_s"] / case["wall_s"])
@@ -80,7 +89,7 @@ def test_quick_benchmarks_as_plain_python_give_every_key(tmp_path):
     assert proc.returncode == 0, proc.stderr
     doc = json.loads(out.read_text())
     assert doc["quick"] is True
-    _check_bench_doc(doc, [64, 256], [2, 3])
+    _check_bench_doc(doc, [64, 256], [2, 3], scale=[SilCase(5, 64, 0.005)])
     png = plots / "sil_cost.png"
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert "speed-up" in proc.stdout and "sim s/wall s" in proc.stdout

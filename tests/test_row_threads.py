@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from sim_backend.batch.batch_world import run_batch
-from sim_backend.batch.row_threads import RowThreads, claim, finish, row_done
+from sim_backend.batch.row_threads import RowThreads, ThreadChoice, claim, finish, row_done
 
 from .conftest import short_case1
 
@@ -73,6 +73,63 @@ def test_bad_thread_counts_are_refused():
     for bad in (0, -1, 1.5, True, "2"):
         with pytest.raises(ValueError):
             RowThreads(_rows, (), bad)
+
+
+def test_solo_ticks_are_done_by_the_caller_alone():
+    hits, who, tick = np.zeros(40, np.int64), np.full(40, -1), np.zeros(1)
+    with RowThreads(_rows, (tick, hits, who), 2) as rt:
+        rt.solo = True
+        for k in range(1, 51):
+            who.fill(-1)
+            rt.run()
+            assert np.all(hits == k) and np.all(who == 0)
+        rt.solo = False  # and the helper takes rows again afterwards
+        helped = 0
+        for _ in range(200):
+            rt.run()
+            helped += int((who == 1).sum())
+        assert np.all(hits == 250) and helped > 0
+
+
+def test_thread_choice_keeps_the_helpers_only_while_they_are_faster():
+    """Whole-tick times fed in: the choice follows the faster mode, probe after probe."""
+    hits, who, tick = np.zeros(8, np.int64), np.full(8, -1), np.zeros(1)
+    with RowThreads(_rows, (tick, hits, who), 2) as rt:
+        choice = ThreadChoice(rt, window=5, rounds=2, every=30)
+        cost = {True: 1000, False: 1500}  # ns a tick alone / with the helpers
+        seen = []
+        for _ in range(20):  # the first probe: 2 windows of each mode
+            seen.append(rt.solo)
+            choice.tick(cost[rt.solo])
+        assert seen.count(True) == seen.count(False) == 10
+        assert rt.solo and choice.threads == 1 and choice.probes == 1
+        assert choice.speedup == pytest.approx(1000 / 1500)
+        assert choice.describe().startswith("1 thread of 2")
+        cost = {True: 1000, False: 600}  # the load went away: helpers pay again
+        for _ in range(30):
+            assert rt.solo  # kept until the next probe
+            choice.tick(cost[rt.solo])
+        for _ in range(10):  # the next probe: one window of each
+            choice.tick(cost[rt.solo])
+        assert not rt.solo and choice.threads == 2 and choice.probes == 2
+        assert choice.describe().startswith("2 threads: 1.67x")
+    single = RowThreads(_rows, (tick, hits, who), 1)
+    alone = ThreadChoice(single)
+    alone.tick(5)
+    assert not single.solo and alone.threads == 1 and alone.describe() == "1 thread"
+
+
+def test_batch_world_says_how_many_threads_it_used():
+    sc = short_case1("sim.duration=0.7", "particle_filter.particles=300")  # past the first probe
+    from sim_backend.batch.batch_world import BatchWorld
+
+    w = BatchWorld(sc, 5, threads=2)
+    try:
+        w.run()
+        assert w.thread_choice.probes >= 1 and w.threads_used in (1, 2)
+        assert w.thread_note.startswith(f"{w.threads_used} thread")
+    finally:
+        w.close()
 
 
 def test_batch_world_numbers_do_not_depend_on_threads():

@@ -24,8 +24,10 @@ What is measured
               case 1 (3 robots, N = 10 000, 1 ms step) and 10, 30, 100 robots at N = 1 000,
               and the same for ``sim_backend.batch.batch_world.BatchWorld`` when it is importable,
               on one thread (``batch_world_1core``: the "one core" of the targets) and on
-              every core (``batch_world``). Construction is timed apart (``build_s``) and a
-              short run of the same team warms every cache first.
+              every core (``batch_world``, which keeps its helper threads only while they make
+              the ticks faster: ``thread_note`` says what it chose), and on one thread for
+              150 and 250 robots (``scale``: is the cost still linear?). Construction is timed
+              apart (``build_s``) and a short run of the same team warms every cache first.
 
 Every timing is taken after a warm-up (numba's compiled kernels loaded, caches filled);
 per-call times are reported as the median (``p50``) and 99th percentile (``p99``) in µs.
@@ -52,7 +54,11 @@ JSON document
 ``sil_us_per_tick``                      {backend: {robot count: µs}}
 ``sil_cases``                            one record per SIL measurement (backend, robots,
                                          particles, dt, sim_s, steps, wall_s, build_s, rtf,
-                                         us_per_tick, us_per_robot_tick, peak_rss_mb)
+                                         us_per_tick, us_per_robot_tick, peak_rss_mb, threads
+                                         asked for, threads_used at the end, thread_note)
+``sil_linearity``                        the one-thread batch world's ns per robot-particle
+                                         per tick by team size (the largest team's N), and
+                                         the largest team's over the smallest's
 ``peak_rss_mb``                          {measurement name: MiB}; ``rss_floor_mb``
 ``machine``                              cpu model, cores, python, numpy, numba, numba_used
 ``plan``                                 the sizes that were measured
@@ -115,6 +121,9 @@ class BenchPlan:
     min_calls: int = 500
     sil: tuple[SilCase, ...] = (SilCase(3, 10000, 2.0), SilCase(10, 1000, 2.0),
                                 SilCase(30, 1000, 1.0), SilCase(100, 1000, 1.0))
+    #: larger teams for the batch world on one thread only (World would take hours): is the
+    #: cost per tick still linear in robots x particles?
+    scale: tuple[SilCase, ...] = (SilCase(150, 1000, 0.5), SilCase(250, 1000, 0.5))
     sil_warmup_steps: int = 10
     dt: float = 0.001
     seed: int = 0
@@ -132,7 +141,7 @@ class BenchPlan:
         return cls(pf_calls=400, step_calls=400, baseline_calls=200, warmup_calls=30, min_calls=60,
                    sil=(SilCase(3, 10000, 0.2), SilCase(10, 1000, 0.1),
                         SilCase(30, 1000, 0.04), SilCase(100, 1000, 0.01)),
-                   sil_warmup_steps=3)
+                   scale=(SilCase(250, 1000, 0.01),), sil_warmup_steps=3)
 
     def calls_for(self, n: int) -> int:
         return max(self.min_calls, min(self.pf_calls, self.pf_calls * 20000 // max(n, 1)))
@@ -151,7 +160,7 @@ class BenchPlan:
             raise ConfigError(f"must be integers >= 1, got {self.pf_particles!r}", source="bench", key="pf_particles")
         if not (self.dt > 0 and math.isfinite(self.dt)):
             raise ConfigError(f"must be > 0, got {self.dt!r}", source="bench", key="dt")
-        for c in self.sil:
+        for c in self.sil + self.scale:
             if c.robots < 1 or c.particles < 1 or not c.duration >= self.dt:
                 raise ConfigError(f"bad SIL case {c}: robots, particles >= 1 and duration >= dt",
                                   source="bench", key="sil")
@@ -169,6 +178,8 @@ def bench_scenario(robots: int, particles: int, duration: float = 1.0, dt: float
     offset its place in the grid; the 3-robot team is ``config/paper_case1.yaml``'s. (On a
     1 m grid many pairs sit exactly 5 m apart, on the edge of the radio range, and their
     links flicker from tick to tick, which measures the flicker rather than the simulator.)
+    Teams of more than 170 robots get an arena stretched north to hold the grid; at most
+    254 robots (a robot's id is its MAVLink system id, 1..254).
     """
     from qbot_runtime.config.scenario import Scenario, grid_team
     from qbot_runtime.config.schema import build
@@ -179,6 +190,9 @@ def bench_scenario(robots: int, particles: int, duration: float = 1.0, dt: float
     data = {"name": f"bench_{robots}x{particles}", "source": [15.0, 15.0], "robots": team,
             "sim": {"dt": dt, "duration": duration, "record_every": max(dt, 0.05)},
             "particle_filter": {"particles": particles}}
+    rows = math.ceil(robots / 10)
+    if rows > 17:  # more than 170 robots: the arena grows north so the grid (the same density) fits
+        data["arena"] = {"x_min": 0.0, "x_max": 30.0, "y_min": 0.0, "y_max": 3.0 + 1.5 * rows + 3.0}
     sc = build(Scenario, data, "", "bench")
     return sc if robots <= 3 else grid_team(sc, robots, spacing=1.5, cols=10)
 
@@ -355,11 +369,14 @@ def _measure_sil(spec: dict) -> dict:
     world.run()
     t2 = time.perf_counter()
     threads = getattr(world, "threads", 1)
+    used = getattr(world, "threads_used", threads)  # the batch world keeps helpers only where they pay
+    note = getattr(world, "thread_note", f"{threads} thread")
     if hasattr(world, "close"):
         world.close()
     wall = t2 - t1
     steps = sc.steps
-    return {"backend": spec["backend"], "threads": threads, "robots": robots, "particles": n, "dt": dt,
+    return {"backend": spec["backend"], "threads": threads, "threads_used": used, "thread_note": note,
+            "robots": robots, "particles": n, "dt": dt,
             "sim_s": steps * dt, "steps": steps, "wall_s": wall, "build_s": t1 - t0,
             "rtf": steps * dt / wall, "us_per_tick": wall / steps * 1e6,
             "us_per_robot_tick": wall / steps / robots * 1e6}
@@ -458,7 +475,8 @@ def plan_from_options(quick: bool = False, sizes: list[str] | tuple[str, ...] = 
     """The preset (:meth:`BenchPlan.quick` or :meth:`~BenchPlan.full`) with ``name=value`` changes.
 
     ``name`` is a field of :class:`BenchPlan`; integer tuples take ``1000,10000``, ``sil``
-    takes ``ROBOTSxPARTICLESxSECONDS,...`` (e.g. ``3x10000x1.0,10x1000x0.5``) and
+    and ``scale`` take ``ROBOTSxPARTICLESxSECONDS,...`` (e.g. ``3x10000x1.0,10x1000x0.5``;
+    ``scale=`` empty: none) and
     ``backends`` takes ``world,batch_world``. Raises ConfigError for an unknown name or
     an unusable value.
     """
@@ -474,9 +492,9 @@ def plan_from_options(quick: bool = False, sizes: list[str] | tuple[str, ...] = 
             raise ConfigError(f"expects NAME=VALUE with NAME one of {', '.join(kinds)}, got {item!r}",
                               source="--sizes")
         try:
-            if name == "sil":
+            if name in ("sil", "scale"):
                 cases = []
-                for part in text.split(","):
+                for part in (t for t in text.split(",") if t.strip()):
                     r, n, d = part.strip().lower().split("x")
                     cases.append(SilCase(int(r), int(n), float(d)))
                 changes[name] = tuple(cases)
@@ -558,7 +576,8 @@ def run_benchmarks(quick: bool = False, progress: Callable[[str], None] | None =
     for key, backend, threads in variants:
         if backend in doc["sil_backends_missing"]:
             continue
-        for case in plan.sil:
+        cases = plan.sil + (plan.scale if key == "batch_world_1core" else ())
+        for case in cases:
             name = f"sil_{key}_{case.robots}x{case.particles}"
             r = run(name, {"kind": "sil", "backend": backend, "threads": threads, "robots": case.robots,
                            "particles": case.particles, "duration": case.duration, "dt": plan.dt,
@@ -570,15 +589,34 @@ def run_benchmarks(quick: bool = False, progress: Callable[[str], None] | None =
             doc["sil_cases"].append(r)
             doc["sil_rtf"].setdefault(key, {})[str(case.robots)] = r["rtf"]
             doc["sil_us_per_tick"].setdefault(key, {})[str(case.robots)] = r["us_per_tick"]
+    doc["sil_linearity"] = sil_linearity(doc["sil_cases"])
     doc["wall_s"] = time.perf_counter() - t_start
     if plot_dir is not None:
         doc["plots"] = [str(p) for p in plot_bench(doc, plot_dir)]
     return doc
 
 
+def sil_linearity(cases: list[dict], key: str = "batch_world_1core") -> dict:
+    """How far the one-thread batch world's cost per tick is from linear in robots x particles:
+    ns per robot-particle per tick at each team size with the largest team's particle count,
+    and the largest team's figure over the smallest team's (1.0 = linear)."""
+    mine = [c for c in cases if _label(c) == key]
+    if not mine:
+        return {"key": key, "ns_per_robot_particle": {}}
+    n = max(mine, key=lambda c: c["robots"])["particles"]
+    mine = sorted((c for c in mine if c["particles"] == n), key=lambda c: c["robots"])
+    per = {str(c["robots"]): c["us_per_tick"] * 1000.0 / (c["robots"] * c["particles"]) for c in mine}
+    out = {"key": key, "particles": n, "ns_per_robot_particle": per}
+    if len(mine) >= 2:
+        out["largest_robots"], out["smallest_robots"] = mine[-1]["robots"], mine[0]["robots"]
+        out["largest_over_smallest"] = per[str(mine[-1]["robots"])] / per[str(mine[0]["robots"])]
+    return out
+
+
 def _plan_data(plan: BenchPlan) -> dict:
     d = asdict(plan)
     d["sil"] = [asdict(c) for c in plan.sil]
+    d["scale"] = [asdict(c) for c in plan.scale]
     d["pf_particles"] = list(plan.pf_particles)
     d["backends"] = list(plan.backends)
     return d
@@ -607,6 +645,12 @@ def format_bench(doc: dict) -> str:
                  f"{doc['speedup_vs_baseline']:.2f}x")
     lines.append("")
     lines.append(format_sil_table(doc["sil_cases"]))
+    lin = doc.get("sil_linearity", {})
+    if "largest_over_smallest" in lin:
+        per = ", ".join(f"{r}: {v:.1f}" for r, v in lin["ns_per_robot_particle"].items())
+        lines.append(f"{lin['key']}, N = {lin['particles']}: ns per robot-particle per tick (robots: ns) {per}; "
+                     f"{lin['largest_robots']} robots / {lin['smallest_robots']} = "
+                     f"{lin['largest_over_smallest']:.2f} (1 = linear)")
     for b in doc.get("sil_backends_missing", []):
         lines.append(f"({b}: not importable, not measured)")
     lines.append("")
@@ -627,12 +671,12 @@ def _label(case: dict) -> str:
 def format_sil_table(cases: list[dict]) -> str:
     """How the SIL's cost per tick grows with robots x particles."""
     head = (f"{'SIL backend':<18}{'robots':>7}{'N':>8}{'robots*N':>10}{'us/tick':>11}"
-            f"{'us/robot':>10}{'sim s/wall s':>14}{'RSS MiB':>9}")
+            f"{'us/robot':>10}{'sim s/wall s':>14}{'RSS MiB':>9}  threads")
     lines = [head]
     for c in sorted(cases, key=lambda c: (_label(c), c["robots"] * c["particles"], c["robots"])):
         lines.append(f"{_label(c):<18}{c['robots']:>7}{c['particles']:>8}{c['robots'] * c['particles']:>10}"
                      f"{c['us_per_tick']:>11.0f}{c['us_per_robot_tick']:>10.0f}{c['rtf']:>14.3f}"
-                     f"{c.get('peak_rss_mb', math.nan):>9.1f}")
+                     f"{c.get('peak_rss_mb', math.nan):>9.1f}  {c.get('thread_note', c.get('threads', 1))}")
     return "\n".join(lines)
 
 

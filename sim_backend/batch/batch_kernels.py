@@ -480,6 +480,7 @@ def relate(team, tab, rob, track):
     ry = np.empty(n + 1)
     rw = np.empty(n + 1)
     act_row = np.empty(n + 1, np.bool_)
+    lk = np.empty(n, np.int64)  # robot i's linked robots, by id
     rng = prm[P_RANGE]
     rng2 = rng * rng
     dt = prm[P_DT]
@@ -489,12 +490,14 @@ def relate(team, tab, rob, track):
         xi = hand[i, 0]
         yi = hand[i, 1]
         count = 0
-        for j in range(n):
+        for jj in range(n):  # by id, so the loops below go over lk alone
+            j = order[jj]
             a = False
             if have[i, j]:
                 a = _within(rpos[i, j, 0] - xi, rpos[i, j, 1] - yi, rng, rng2)
             linked[i, j] = a
             if a:
+                lk[count] = j
                 count += 1
             if a != m_linked[i, j]:
                 view_changed[i] = True
@@ -506,8 +509,8 @@ def relate(team, tab, rob, track):
         # (15): [p_s] + linked estimates (by sender id); own estimate when alone
         by_spread = prm[P_BY_SPREAD] != 0.0
         if by_spread:  # a spread not sent (0) anywhere: equal weights, as fusion.fuse_by_spread
-            for j in range(n):
-                if linked[i, j] and not rspread[i, j] > 0.0:
+            for c in range(count):
+                if not rspread[i, lk[c]] > 0.0:
                     by_spread = False
         if by_spread:  # fusion.fuse_by_spread: w = 1 / max(s, s_min)^2, in row order, gated
             smin = prm[P_MIN_SPREAD]
@@ -519,14 +522,13 @@ def relate(team, tab, rob, track):
                 ry[0] = p_s[i, 1]
                 rw[0] = 1.0 / (v * v)
                 nr = 1
-            for jj in range(n):
-                j = order[jj]
-                if linked[i, j]:
-                    v = rspread[i, j] if rspread[i, j] > smin else smin
-                    rx[nr] = rest[i, j, 0]
-                    ry[nr] = rest[i, j, 1]
-                    rw[nr] = 1.0 / (v * v)
-                    nr += 1
+            for c in range(count):
+                j = lk[c]
+                v = rspread[i, j] if rspread[i, j] > smin else smin
+                rx[nr] = rest[i, j, 0]
+                ry[nr] = rest[i, j, 1]
+                rw[nr] = 1.0 / (v * v)
+                nr += 1
             fx, fy, tw = _gated_fusion(rx, ry, rw, act_row, nr, prm[P_GATE])
             fused[i, 0] = fx
             fused[i, 1] = fy
@@ -544,16 +546,15 @@ def relate(team, tab, rob, track):
                 fx = p_s[i, 0]
                 fy = p_s[i, 1]
                 k = 1
-            for jj in range(n):
-                j = order[jj]
-                if linked[i, j]:
-                    if k == 0:
-                        fx = rest[i, j, 0]
-                        fy = rest[i, j, 1]
-                    else:
-                        fx += rest[i, j, 0]
-                        fy += rest[i, j, 1]
-                    k += 1
+            for c in range(count):
+                j = lk[c]
+                if k == 0:
+                    fx = rest[i, j, 0]
+                    fy = rest[i, j, 1]
+                else:
+                    fx += rest[i, j, 0]
+                    fy += rest[i, j, 1]
+                k += 1
             fused[i, 0] = fx / k
             fused[i, 1] = fy / k
             fused_spread[i] = rob.spread[i]

@@ -71,6 +71,7 @@ from __future__ import annotations
 
 import math
 import threading
+import time
 
 import numpy as np
 
@@ -84,7 +85,7 @@ from qbot_runtime.algorithm.signal_model import SignalModel
 from qbot_runtime.algorithm.vmath import draw_source
 
 from sim_backend.batch import batch_kernels as K
-from sim_backend.batch.row_threads import RowThreads
+from sim_backend.batch.row_threads import RowThreads, ThreadChoice
 from sim_backend.batch.row_threads import available_cores as n_cores
 from sim_backend.dynamics import QbotBody
 from sim_backend.results import RunResult, record_run
@@ -274,6 +275,8 @@ class BatchWorld:
             float(mdl._half_slope), float(mdl._min_d2), 0.5 / self.R, self.log_w, self.weights,
             float(self._ess_min), self._sums, self.estimate, self._code), self.threads, rows=n)
         self.threads = self._rows.threads
+        #: keeps the helpers only while they make the ticks faster (threads_used, thread_note)
+        self.thread_choice = ThreadChoice(self._rows)
 
         # neighbour tables: receiver r x sender s
         self.have = np.zeros((n, n), bool)
@@ -504,8 +507,23 @@ class BatchWorld:
         return val
 
     # -- the tick ---------------------------------------------------------------------------------
+    @property
+    def threads_used(self) -> int:
+        """Threads the filters' rows run on now (1 where the helpers would be slower)."""
+        return self.thread_choice.threads
+
+    @property
+    def thread_note(self) -> str:
+        """The threads used and why, in one line."""
+        return self.thread_choice.describe()
+
     def step(self) -> None:
         """One tick of every robot, then every body (see the module docstring)."""
+        t0 = time.perf_counter_ns()
+        self._step()
+        self.thread_choice.tick(time.perf_counter_ns() - t0)
+
+    def _step(self) -> None:
         k = self.k
         t = k * self.dt
         slot = k % self.delay

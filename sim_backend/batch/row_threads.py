@@ -313,6 +313,11 @@ class RowThreads:
         self.ctrl[CLAIMS] = 1 << 62  # no tick posted: nothing to claim
         self.ctrl[IDLE] = idle_polls() if threads > 1 else 0
         self._kernel, self._args = kernel, args
+        #: do every row on the caller, the helpers left idle (they sleep after IDLE_SECONDS);
+        #: :class:`ThreadChoice` sets it where the helpers would make the ticks slower
+        self.solo = False
+        self._solo_ctrl = np.zeros(8, np.int64)
+        self._solo_ctrl[CLAIMS] = 1 << 62
         self._errors: list[BaseException] = []
         self._go = [threading.Event() for _ in range(threads - 1)]
         if threads > 1:
@@ -336,6 +341,10 @@ class RowThreads:
             raise self._errors[0]
         if self.ctrl[STOP]:
             raise RuntimeError("RowThreads is closed")
+        if self.solo and self._go:
+            post(self._solo_ctrl)  # a control array no helper watches
+            self._kernel(self._solo_ctrl, False, *self._args)
+            return
         if post(self.ctrl) and os.getpid() == self._pid:  # a forked child has no helpers: it
             for go in self._go:                            # does every row itself
                 go.set()
@@ -352,3 +361,94 @@ class RowThreads:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+class ThreadChoice:
+    """Keeps a :class:`RowThreads` on its helpers only while they make the ticks faster.
+
+    Helpers do not always pay: on a machine whose two vCPUs are one core's two hardware
+    threads, a helper spinning beside the caller's serial work (the neighbour tables, the
+    triggers, Python) slows it, and under load from other processes the helper waits for a
+    core; the batch world was measured slower on two threads than on one at every size then.
+    So the caller times whole ticks (``tick(ns)`` after each) in windows of ``window`` ticks,
+    alternately with the helpers and without (:attr:`RowThreads.solo`), ``rounds`` windows of
+    each at the start and one of each every ``every`` ticks after, the first tick after a
+    switch left out; it keeps the helpers only if the mean tick with them is shorter than the
+    mean without (the mean, not the median: a thread that loses its core for a scheduler slice
+    makes a few long ticks, which is the cost). No number depends on it (which thread computes
+    a row changes nothing).
+    """
+
+    def __init__(self, rows: RowThreads, window: int = 100, rounds: int = 3, every: int = 3000):
+        if window < 3 or rounds < 1 or every < 1:
+            raise ValueError("window >= 3, rounds >= 1 and every >= 1")
+        self.rows = rows
+        self.window, self.rounds, self.every = window, rounds, every
+        self.active = len(rows._go) > 0  #: False: one thread only, nothing to choose
+        self.speedup = float("nan")  #: mean tick alone / mean tick with the helpers, last probe
+        self.probes = 0  #: probes finished
+        self._times: dict[bool, list[int]] = {False: [], True: []}
+        self._plan: list[bool] = []  # the solo setting of each window of the current probe
+        self._left = 0  # ticks left in the current window (or until the next probe)
+        self._skip = False
+        self._probing = False
+        if self.active:
+            self._start_probe(self.rounds)
+
+    @property
+    def threads(self) -> int:
+        """Threads the rows run on now."""
+        return 1 if (self.rows.solo or not self.active) else self.rows.threads
+
+    def _start_probe(self, rounds: int) -> None:
+        self._probing = True
+        self._times = {False: [], True: []}
+        self._plan = [False, True] * rounds
+        self._next_window()
+
+    def _next_window(self) -> None:
+        self.rows.solo = self._plan.pop(0)
+        self._left = self.window
+        self._skip = True
+
+    def tick(self, ns: int) -> None:
+        """The wall time of the tick that just ended, in ns."""
+        if not self.active:
+            return
+        self._left -= 1
+        if not self._probing:
+            if self._left <= 0:
+                self._start_probe(1)
+            return
+        if self._skip:  # the tick after a switch: helpers waking or going idle
+            self._skip = False
+        else:
+            self._times[self.rows.solo].append(ns)
+        if self._left > 0:
+            return
+        if self._plan:
+            self._next_window()
+        else:
+            self._decide()
+
+    def _decide(self) -> None:
+        shared = float(np.mean(self._times[False]))
+        alone = float(np.mean(self._times[True]))
+        self.speedup = alone / shared if shared > 0 else float("nan")
+        self.rows.solo = not (shared < alone)
+        self._probing = False
+        self.probes += 1
+        self._times = {False: [], True: []}
+        self._left = self.every
+
+    def describe(self) -> str:
+        """One line: the threads used and why."""
+        if not self.active:
+            return f"{self.rows.threads} thread"
+        if not self.probes:
+            return f"{self.rows.threads} threads (not yet measured)"
+        if self.rows.solo:
+            return (f"1 thread of {self.rows.threads}: with the helpers a tick took {1 / self.speedup:.2f}x "
+                    f"as long (last of {self.probes} measurements)")
+        return (f"{self.rows.threads} threads: {self.speedup:.2f}x one thread's speed "
+                f"(last of {self.probes} measurements)")
