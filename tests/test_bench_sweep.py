@@ -32,7 +32,8 @@ GRID = {"trigger.floor": ["0.5", "2.0"], "consensus.alpha": ["17"]}
 
 TINY_SIZES = ["pf_particles=64,256", "pf_calls=20", "min_calls=10", "step_particles=128", "step_calls=20",
               "baseline_particles=128", "baseline_calls=10", "warmup_calls=3",
-              "sil=2x64x0.005,3x64x0.005", "scale=5x64x0.005", "sil_warmup_steps=2"]
+              "sil=2x64x0.005,3x64x0.005", "scale=5x64x0.005", "sweep_duration=0.005",
+              "sil_warmup_steps=2"]
 
 
 def _positive_finite(v) -> bool:
@@ -62,6 +63,11 @@ def _check_bench_doc(doc: dict, pf_sizes, robot_counts, scale=()):
     assert len(doc["sil_cases"]) == len(robot_counts) * len(doc["sil_rtf"]) + len(scale) * ("batch_world_1core" in doc["sil_rtf"])
     for case in doc["sil_cases"]:  # each says how many threads it ran on, and why
         assert 1 <= case["threads_used"] <= case["threads"] and case["thread_note"].startswith(f"{case['threads_used']} thread")
+    if "batch_world" in doc["sil_rtf"]:  # case 1 in every core's process at once
+        sw = doc["sweep"]
+        assert sw["processes"] == doc["machine"]["cores_usable"] == len(sw["rtf_each"])
+        assert all(_positive_finite(v) for v in sw["rtf_each"])
+        assert sw["sim_s_per_wall_s"] == pytest.approx(sum(sw["rtf_each"]))
     lin = doc["sil_linearity"]
     if "batch_world_1core" in doc["sil_rtf"]:
         per = lin["ns_per_robot_particle"]
@@ -107,6 +113,27 @@ def test_run_benchmarks_in_process_api_and_report():
     assert "N = 50" in text and "world" in text
     assert format_sil_table(doc["sil_cases"]).splitlines()[1].split()[:3] == ["world", "1", "32"]
     json.dumps(doc)  # the document is plain JSON
+
+
+def test_the_sweep_prediction_is_rounds_of_runs_at_the_measured_rate():
+    from qbot_runtime.tools.bench import predict_sweep_s
+    from qbot_runtime.tools.sweep import predict_from_bench
+
+    doc = {"sweep": {"processes": 2, "sim_s_per_wall_s": 5.0, "rtf_each": [2.5, 2.5], "build_s": 0.5,
+                     "rtf_alone": 4.0}}
+    # 2 workers on 2 cores: each run 0.5 + 20 / 2.5 = 8.5 s, 10 runs in 5 rounds
+    assert predict_sweep_s(doc, 10, 20.0, 2) == pytest.approx(5 * 8.5)
+    assert predict_sweep_s(doc, 11, 20.0, 2) == pytest.approx(6 * 8.5)  # a last round of one run
+    # one worker has a core to spare: it runs at the rate alone, 0.5 + 20 / 4
+    assert predict_sweep_s(doc, 3, 20.0, 1) == pytest.approx(3 * 5.5)
+    # four workers share two cores: each run takes twice as long, two rounds
+    assert predict_sweep_s(doc, 8, 20.0, 4) == pytest.approx(2 * 17.0)
+    assert predict_sweep_s({}, 8, 20.0, 2) is None and predict_sweep_s(doc, 0, 20.0, 2) is None
+    stats = {"ran": 10, "runs": 10, "wall_s": 51.0, "workers": 2, "sim_s": [20.0] * 10, "sizes": [(3, 10000)]}
+    line = predict_from_bench(stats, doc)
+    assert "42.5 s for 10 runs on 2 workers" in line and "1.20x the prediction" in line and "other sizes" not in line
+    assert "other sizes" in predict_from_bench({**stats, "sizes": [(3, 150)]}, doc)
+    assert "no sweep measurement" in predict_from_bench(stats, {})
 
 
 def test_bench_sizes_are_checked():

@@ -59,6 +59,11 @@ JSON document
 ``sil_linearity``                        the one-thread batch world's ns per robot-particle
                                          per tick by team size (the largest team's N), and
                                          the largest team's over the smallest's
+``sweep``                                case 1 (3 x 10 000, one thread) in as many processes
+                                         as usable cores at once: processes, duration,
+                                         rtf_each, sim_s_per_wall_s (their sum), what
+                                         :func:`predict_sweep_s` and ``qbot sweep --bench``
+                                         predict a sweep's wall time from
 ``peak_rss_mb``                          {measurement name: MiB}; ``rss_floor_mb``
 ``machine``                              cpu model, cores, python, numpy, numba, numba_used
 ``plan``                                 the sizes that were measured
@@ -124,6 +129,9 @@ class BenchPlan:
     #: larger teams for the batch world on one thread only (World would take hours): is the
     #: cost per tick still linear in robots x particles?
     scale: tuple[SilCase, ...] = (SilCase(150, 1000, 0.5), SilCase(250, 1000, 0.5))
+    #: case 1 in every core's process at once, one thread each (as a sweep runs it): the
+    #: throughput a sweep's prediction uses; 0 s: not measured
+    sweep_duration: float = 2.0
     sil_warmup_steps: int = 10
     dt: float = 0.001
     seed: int = 0
@@ -141,7 +149,7 @@ class BenchPlan:
         return cls(pf_calls=400, step_calls=400, baseline_calls=200, warmup_calls=30, min_calls=60,
                    sil=(SilCase(3, 10000, 0.2), SilCase(10, 1000, 0.1),
                         SilCase(30, 1000, 0.04), SilCase(100, 1000, 0.01)),
-                   scale=(SilCase(250, 1000, 0.01),), sil_warmup_steps=3)
+                   scale=(SilCase(250, 1000, 0.01),), sweep_duration=0.2, sil_warmup_steps=3)
 
     def calls_for(self, n: int) -> int:
         return max(self.min_calls, min(self.pf_calls, self.pf_calls * 20000 // max(n, 1)))
@@ -442,6 +450,67 @@ def _run_isolated(spec: dict, timeout: float) -> dict:
         raise BenchError(f"benchmark {spec['kind']} printed no result") from None
 
 
+def _run_concurrently(spec: dict, count: int, timeout: float) -> list[dict]:
+    """``count`` measurement processes of ``spec`` started together; their results."""
+    import tempfile
+
+    cmd = [sys.executable, "-m", "qbot_runtime.tools.bench", "--worker"]
+    procs = []
+    try:
+        for _ in range(count):
+            err = tempfile.TemporaryFile(mode="w+")
+            p = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=err,
+                                 text=True, env=_child_env())
+            procs.append((p, err))
+            p.stdin.write(json.dumps(spec))
+            p.stdin.close()
+        out = []
+        deadline = time.monotonic() + timeout
+        for p, err in procs:
+            try:
+                p.wait(timeout=max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                raise BenchError(f"benchmark {spec['kind']} did not finish within {timeout:g} s") from None
+            stdout = p.stdout.read()
+            if p.returncode != 0:
+                err.seek(0)
+                tail = (err.read().strip().splitlines() or ["no output"])[-1]
+                raise BenchError(f"benchmark {spec['kind']} failed (exit {p.returncode}): {tail}")
+            try:
+                out.append(json.loads(stdout.strip().splitlines()[-1]))
+            except (IndexError, ValueError):
+                raise BenchError(f"benchmark {spec['kind']} printed no result") from None
+        return out
+    except OSError as exc:
+        raise BenchError(f"cannot start a benchmark process ({exc.strerror})") from None
+    finally:
+        for p, err in procs:
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+            p.stdout.close()
+            err.close()
+
+
+def predict_sweep_s(doc: dict, runs: int, duration: float, workers: int) -> float | None:
+    """The wall time the bench predicts for ``runs`` runs of ``duration`` simulated seconds of
+    case 1 (3 robots, N = 10 000) on ``workers`` worker processes, from ``doc["sweep"]``
+    (every core's process running case 1 at once, one thread each): the runs go in rounds of
+    ``workers``, each run taking its build time plus ``duration`` at the rate one of those
+    processes kept. None if the document has no such measurement."""
+    sw = doc.get("sweep")
+    if not sw or runs < 1 or workers < 1 or not sw["sim_s_per_wall_s"] > 0:
+        return None
+    busy = min(workers, sw["processes"])
+    each = sw["sim_s_per_wall_s"] / sw["processes"]  # one process's rate with every core busy
+    if busy < sw["processes"]:
+        each = max(each, sw.get("rtf_alone", each))  # cores to spare: at most as fast as alone
+    per_run = sw.get("build_s", 0.0) + duration / each
+    # more workers than cores share them: the cores' total rate, spread over the workers
+    per_run *= max(1.0, workers / sw["processes"])
+    return math.ceil(runs / workers) * per_run
+
+
 # -- the suite -------------------------------------------------------------------------
 def machine_info() -> dict:
     """CPU model, cores and library versions of this machine."""
@@ -502,7 +571,7 @@ def plan_from_options(quick: bool = False, sizes: list[str] | tuple[str, ...] = 
                 changes[name] = tuple(v.strip() for v in text.split(",") if v.strip())
             elif name == "pf_particles":
                 changes[name] = tuple(int(v) for v in text.split(","))
-            elif name in ("dt", "timeout"):
+            elif name in ("dt", "timeout", "sweep_duration"):
                 changes[name] = float(text)
             else:
                 changes[name] = int(text)
@@ -590,6 +659,18 @@ def run_benchmarks(quick: bool = False, progress: Callable[[str], None] | None =
             doc["sil_rtf"].setdefault(key, {})[str(case.robots)] = r["rtf"]
             doc["sil_us_per_tick"].setdefault(key, {})[str(case.robots)] = r["us_per_tick"]
     doc["sil_linearity"] = sil_linearity(doc["sil_cases"])
+    if plan.sweep_duration > 0 and "batch_world" in plan.backends and "batch_world" not in doc["sil_backends_missing"]:
+        procs = machine_info()["cores_usable"]
+        say(f"sweep_{procs}x_3x10000")
+        spec = {"kind": "sil", "backend": "batch_world", "threads": 1, "robots": 3,
+                "particles": 10000, "duration": plan.sweep_duration, "dt": plan.dt, "seed": plan.seed,
+                "warmup_steps": plan.sil_warmup_steps}
+        t0 = time.perf_counter()
+        rs = _run_concurrently(spec, procs, plan.timeout)
+        doc["sweep"] = {"processes": procs, "duration": plan.sweep_duration, "wall_s": time.perf_counter() - t0,
+                        "rtf_each": [r["rtf"] for r in rs], "sim_s_per_wall_s": sum(r["rtf"] for r in rs),
+                        "build_s": sum(r["build_s"] for r in rs) / len(rs),
+                        "rtf_alone": doc["sil_rtf"].get("batch_world_1core", {}).get("3", 0.0)}
     doc["wall_s"] = time.perf_counter() - t_start
     if plot_dir is not None:
         doc["plots"] = [str(p) for p in plot_bench(doc, plot_dir)]
@@ -645,6 +726,11 @@ def format_bench(doc: dict) -> str:
                  f"{doc['speedup_vs_baseline']:.2f}x")
     lines.append("")
     lines.append(format_sil_table(doc["sil_cases"]))
+    if doc.get("sweep"):
+        sw = doc["sweep"]
+        lines.append(f"sweep throughput: case 1 in {sw['processes']} processes at once, one thread each: "
+                     + ", ".join(f"{r:.2f}" for r in sw["rtf_each"])
+                     + f" sim s per wall s, {sw['sim_s_per_wall_s']:.2f} together")
     lin = doc.get("sil_linearity", {})
     if "largest_over_smallest" in lin:
         per = ", ".join(f"{r}: {v:.1f}" for r, v in lin["ns_per_robot_particle"].items())

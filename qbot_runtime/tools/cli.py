@@ -227,6 +227,8 @@ def _parser() -> argparse.ArgumentParser:
     w.add_argument("--out", type=Path, default=None, metavar="DIR",
                    help="results.jsonl is appended as runs finish; a rerun skips finished runs (default: none)")
     w.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE", help=SET_HELP)
+    w.add_argument("--bench", type=Path, default=None, metavar="JSON",
+                   help="a `qbot bench --json` file: say what its sweep throughput predicted for these runs")
 
     f = sub.add_parser("preflight", help="open every device of a robot config, report what answered")
     f.add_argument("robot_config", help="robot YAML, e.g. one written by `qbot emulate`")
@@ -681,8 +683,14 @@ def cmd_bench(args) -> int:
 
 
 def cmd_sweep(args) -> int:
-    from qbot_runtime.tools.sweep import format_cost, format_sweep, parse_grid, run_sweep
+    from qbot_runtime.tools.sweep import format_cost, format_sweep, parse_grid, predict_from_bench, run_sweep
 
+    bench_doc = None
+    if args.bench is not None:
+        try:
+            bench_doc = json.loads(args.bench.read_text())
+        except (OSError, ValueError) as exc:
+            raise ConfigError(f"cannot read a bench JSON file ({exc})", source=str(args.bench)) from None
     stats: dict = {}
     rows = run_sweep(args.config, parse_grid(args.grid), args.runs, seed=args.seed, jobs=args.jobs,
                      scheduler=args.scheduler, out_dir=args.out, progress=True, overrides=args.overrides,
@@ -690,6 +698,8 @@ def cmd_sweep(args) -> int:
     print(format_sweep(rows))
     where = f"Dask at {args.scheduler}" if args.scheduler else (f"{args.jobs} job{'s' if args.jobs != 1 else ''}" if args.jobs else "")
     print(format_cost(stats, where))
+    if bench_doc is not None:
+        print(predict_from_bench(stats, bench_doc))
     return 0
 
 

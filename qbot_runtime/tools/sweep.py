@@ -279,7 +279,7 @@ def _local_pool(tasks: list[_Task], jobs: int) -> Iterator[tuple[_Task, dict]]:
     return pool_map(_run_task, tasks, jobs, args=lambda t: (t.scenario, t.seed))
 
 
-def _dask(tasks: list[_Task], scheduler) -> Iterator[tuple[_Task, dict]]:
+def _dask(tasks: list[_Task], scheduler, info: dict | None = None) -> Iterator[tuple[_Task, dict]]:
     try:
         from distributed import Client, as_completed
     except ImportError:
@@ -293,6 +293,8 @@ def _dask(tasks: list[_Task], scheduler) -> Iterator[tuple[_Task, dict]]:
             raise ConfigError(f"cannot connect to {scheduler!r} ({exc})", source="--scheduler") from None
     else:
         client = scheduler
+    if info is not None:
+        info["workers"] = sum(client.nthreads().values())  # a task per worker thread at a time
     futures = []
     try:
         by_key = {}
@@ -340,8 +342,10 @@ def run_sweep(config_path, grid: dict[str, list], runs: int, seed: int | None = 
     stats
         a dict this call fills with what the sweep cost: ``runs`` (all), ``ran`` (by this
         call; the rest came from ``results.jsonl``), ``wall_s`` (of this call's runs),
-        ``runs_per_hour`` (ran / wall_s x 3600; None when nothing ran) and ``cost_per_run_s``
-        (the mean wall time of one run in its worker).
+        ``runs_per_hour`` (ran / wall_s x 3600; None when nothing ran), ``cost_per_run_s``
+        (the mean wall time of one run in its worker), ``workers`` (processes, or a
+        scheduler's worker threads), and ``sim_s`` and ``sizes`` of the runs that ran (for
+        :func:`predict_from_bench`).
 
     Returns
     -------
@@ -383,13 +387,15 @@ def run_sweep(config_path, grid: dict[str, list], runs: int, seed: int | None = 
 
         bar = tqdm(total=total, initial=total - len(pending), unit="run", desc="sweep")
     stream = None
+    info: dict = {"workers": 0}
     t_start = time.perf_counter()
     try:
         if pending:
             if scheduler is not None:
-                stream = _dask(pending, scheduler)
+                stream = _dask(pending, scheduler, info)
             else:
                 workers = jobs or min(len(pending), os.cpu_count() or 1)
+                info["workers"] = workers
                 stream = _inline(pending) if workers <= 1 else _local_pool(pending, workers)
             for t, res in stream:
                 rec = {"label": t.label, "combo": t.combo, "seed": t.seed, "scenario": t.digest, **res}
@@ -410,9 +416,13 @@ def run_sweep(config_path, grid: dict[str, list], runs: int, seed: int | None = 
     if stats is not None:
         wall = time.perf_counter() - t_start
         ran = [done[(t.label, t.seed)] for t in pending]
-        stats.update({"runs": total, "ran": len(ran), "wall_s": wall,
+        stats.update({"runs": total, "ran": len(ran), "wall_s": wall, "workers": info["workers"],
                       "runs_per_hour": 3600.0 * len(ran) / wall if ran and wall > 0 else None,
-                      "cost_per_run_s": sum(r["wall_s"] for r in ran) / len(ran) if ran else None})
+                      "cost_per_run_s": sum(r["wall_s"] for r in ran) / len(ran) if ran else None,
+                      # what the runs were, for a prediction from the bench (predict_from_bench)
+                      "sim_s": [t.scenario.sim.duration for t in pending],
+                      "sizes": sorted({(len(t.scenario.robots), t.scenario.particle_filter.particles)
+                                       for t in pending})})
     return [_row(label, combo, seeds, done) for label, combo, seeds in combos]
 
 
@@ -462,6 +472,24 @@ def format_cost(stats: dict, workers: str = "") -> str:
     return (f"sweep: {stats['ran']} runs in {stats['wall_s']:.1f} s{(' (' + workers + ')') if workers else ''}: "
             f"{stats['runs_per_hour']:.0f} runs per hour, {stats['cost_per_run_s']:.2f} s of a worker per run"
             + (f" ({stats['runs'] - stats['ran']} more from the results file)" if stats['runs'] > stats['ran'] else ""))
+
+
+def predict_from_bench(stats: dict, bench_doc: dict) -> str:
+    """One line: the wall time ``qbot bench``'s sweep throughput predicted for the runs of
+    ``stats`` (:func:`run_sweep`'s) on its workers, and what they took."""
+    from qbot_runtime.tools.bench import predict_sweep_s
+
+    if not stats.get("ran"):
+        return "prediction: nothing ran"
+    sims = stats["sim_s"]
+    want = predict_sweep_s(bench_doc, len(sims), sum(sims) / len(sims), stats["workers"])
+    if want is None:
+        return "prediction: the bench file has no sweep measurement (qbot bench --json, this version)"
+    line = (f"prediction from the bench: {want:.1f} s for {len(sims)} runs on {stats['workers']} workers; "
+            f"took {stats['wall_s']:.1f} s ({stats['wall_s'] / want:.2f}x the prediction)")
+    if stats.get("sizes") != [(3, 10000)]:
+        line += " [the bench measures 3 robots x N = 10 000; these runs are other sizes]"
+    return line
 
 
 def rows_to_data(rows: list[SweepRow]) -> list[dict]:
