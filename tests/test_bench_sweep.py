@@ -46,9 +46,12 @@ def _check_bench_doc(doc: dict, pf_sizes, robot_counts, scale=()):
         assert sorted(doc[key], key=int) == [str(n) for n in pf_sizes]
         assert all(_positive_finite(v) for v in doc[key].values()), doc[key]
     for key in ("step_us_p50", "step_us_p99", "baseline_us_p50", "baseline_us_p99",
-                "baseline_pf_us_p50", "speedup_vs_baseline", "rss_floor_mb"):
+                "baseline_pf_us_p50", "speedup_vs_baseline", "rss_floor_mb",
+                "step_counter_us_p50", "step_counter_us_p99", "baseline_pf_counter_us_p50",
+                "speedup_counter_vs_baseline"):
         assert _positive_finite(doc[key]), (key, doc[key])
     assert doc["speedup_vs_baseline"] == pytest.approx(doc["baseline_us_p50"] / doc["baseline_pf_us_p50"])
+    assert doc["speedup_counter_vs_baseline"] == pytest.approx(doc["baseline_us_p50"] / doc["baseline_pf_counter_us_p50"])
     # the step's stages, in order, each a share of the step: their mean times add up to at most its mean
     assert list(doc["step_stages"]) == ["estimation", "trigger", "control"]
     assert all(_positive_finite(st["mean_us"]) and st["p50_us"] <= st["p99_us"] for st in doc["step_stages"].values())

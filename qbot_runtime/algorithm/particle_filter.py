@@ -19,6 +19,13 @@ every-step filter; :func:`paper_update` is (11)-(14) transcribed as printed, kep
 and as the benchmark baseline.
 
 The constant 1/sqrt(2 pi R) of (12) cancels in (13), so it is dropped in log space.
+
+Draws (``particle_filter.draws``): with ``generator`` (the default) the rand term of (11) and
+the roughening's gaussians come from the robot's generator one after another, the numbers of
+earlier versions. With ``counter`` they come from a counter-based stream keyed once from that
+generator (:mod:`qbot_runtime.algorithm.counter_stream`): the uniforms are computed inside the
+weighing loop (no pass of their own), the gaussians by Box-Muller in one vectorised loop. The
+initial cloud, the resampling offset and the re-seeds come from the generator either way.
 """
 
 from __future__ import annotations
@@ -28,8 +35,10 @@ import math
 import numpy as np
 
 from qbot_runtime.config.scenario import ArenaSection, ParticleFilterSection
-from qbot_runtime.algorithm.pf_kernels import (HAVE_NUMBA, cloud_spread, gather, jitter, reseed_indexes,
-                                               resample_systematic, spread_from_sums, update_in_place)
+from qbot_runtime.algorithm.counter_stream import new_key
+from qbot_runtime.algorithm.pf_kernels import (HAVE_NUMBA, cloud_spread, counter_normals_into, gather, jitter,
+                                               reseed_indexes, resample_systematic, spread_from_sums,
+                                               update_in_place)
 from qbot_runtime.algorithm.resampling import RESAMPLERS
 from qbot_runtime.algorithm.signal_model import SignalModel, draw_noise
 
@@ -81,6 +90,10 @@ class ParticleFilter:
         self.reseeds = 0  #: partial re-initialisations about the team's estimate (:meth:`reseed`)
         self.skipped = 0
         self.reset()
+        # draws 'counter': the per-particle draws from a counter stream keyed once, now
+        self.counted = cfg.draws == "counter"
+        self.key = new_key(rng) if self.counted else 0  #: the counter stream's seed
+        self.drawn = 0  #: draws taken from the counter stream so far (the next one's index)
 
     def __getstate__(self) -> dict:
         # the draw addresses point into this filter's generator: a copy (copy.deepcopy,
@@ -117,18 +130,24 @@ class ParticleFilter:
         # the rand term of (11): sqrt(R) u with u drawn into a preallocated buffer (uniform:
         # by the compiled kernel itself, the same draws as self.rng.random(out=...))
         kind = self.cfg.predict_noise
-        draw = None
-        if kind == "uniform" and self._draw is not None:
+        draw = counter = None
+        if kind == "uniform" and self.counted:  # drawn inside the weighing loop
+            counter = (self.key, self.drawn)
+            self.drawn += self.n
+        elif kind == "uniform" and self._draw is not None:
             draw = self._draw
         elif kind == "none":
             self._noise.fill(0.0)
+        elif self.counted:  # gaussian: Box-Muller pairs of the counter stream
+            counter_normals_into(self.key, self.drawn, self._noise, self.use_numba)
+            self.drawn += 2 * ((self.n + 1) // 2)
         else:
             draw_noise(self.rng, kind, 1.0, out=self._noise)
         scale = 0.0 if kind == "none" else math.sqrt(self.R)
         # (11), (12) accumulated in log space, and the sums of (13)-(14): fused passes
         sums = update_in_place(self._p[0], self._p[1], float(x_robot[0]), float(x_robot[1]), self._noise,
                                float(reading), m.offset, m._half_slope, m._min_d2, self.R,
-                               self.log_w, self.weights, self._tmp, self.use_numba, scale, draw)
+                               self.log_w, self.weights, self._tmp, self.use_numba, scale, draw, counter)
         if sums is None or not (sums[0] > 0.0 and math.isfinite(sums[0])):
             self._reinitialise()
             return True
@@ -156,7 +175,12 @@ class ParticleFilter:
         self.resamples += 1
         if self.cfg.roughening > 0 or self.cfg.min_jitter > 0:
             sigma = np.maximum(self._rough * np.asarray(ext), self.cfg.min_jitter)
-            z = self.rng.standard_normal(out=self._z)  # (N, 2): the draws' order of earlier versions
+            if self.counted:  # Box-Muller pair m is particle m's (x, y) jitter
+                counter_normals_into(self.key, self.drawn, self._z, self.use_numba)
+                self.drawn += 2 * self.n
+                z = self._z
+            else:
+                z = self.rng.standard_normal(out=self._z)  # (N, 2): the draws' order of earlier versions
             jitter(self._p, z, sigma, self.lo, self.hi, self.use_numba)
 
     def reseed(self, center, sd: float) -> None:

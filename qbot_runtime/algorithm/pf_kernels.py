@@ -57,7 +57,7 @@ except ImportError:  # pragma: no cover
 _FUSED = dict(cache=True, nogil=True, error_model="numpy", fastmath={"contract"})
 
 if HAVE_NUMBA:
-    from qbot_runtime.algorithm.vmath import exp_weight, fill_uniform, vlog
+    from qbot_runtime.algorithm.vmath import counter_double, counter_normals, exp_weight, fill_uniform, vlog
 
     @numba.njit(inline="always")
     def draw_uniform(fn, state, out):
@@ -74,14 +74,35 @@ if HAVE_NUMBA:
         and ``weights`` = exp(log_w), the sums of w, w^2, w x, w y and w (x^2 + y^2) (four
         interleaved partial sums each, added in a fixed order).
         """
-        N = log_w.shape[0]
-        for m in range(N):  # squared distance, (11), (12): one vectorised loop
+        for m in range(log_w.shape[0]):  # squared distance, (11), (12): one vectorised loop
             dx = px[m] - x
             dy = py[m] - y
             d2 = dx * dx + dy * dy
             d2 = min_d2 if d2 < min_d2 else d2  # a NaN particle stays NaN: degenerate, as numpy's
             r = reading - (offset - half_slope * vlog(d2) + noise[m] * scale)
             log_w[m] = log_w[m] - r * r * inv2r
+        return shift_and_sum(px, py, log_w, weights)
+
+    @numba.njit(inline="always")
+    def weigh_row_counter(px, py, x, y, key, base, scale, reading, offset, half_slope, min_d2, inv2r, log_w,
+                          weights):
+        """:func:`weigh_row` with the rand term of (11) ``scale *`` draw ``base + m`` of the counter
+        stream ``key`` (``particle_filter.draws: counter``), computed in the loop itself: no pass
+        of its own, and no chain from one draw to the next."""
+        for m in range(log_w.shape[0]):
+            dx = px[m] - x
+            dy = py[m] - y
+            d2 = dx * dx + dy * dy
+            d2 = min_d2 if d2 < min_d2 else d2
+            u = counter_double(key, base + numba.uint64(m))
+            r = reading - (offset - half_slope * vlog(d2) + u * scale)
+            log_w[m] = log_w[m] - r * r * inv2r
+        return shift_and_sum(px, py, log_w, weights)
+
+    @numba.njit(inline="always")
+    def shift_and_sum(px, py, log_w, weights):
+        """The rest of :func:`weigh_row` after (11), (12): the peak, the shift, exp, the sums."""
+        N = log_w.shape[0]
         full = N - N % 4
         p0 = p1 = p2 = p3 = -math.inf  # the peak in four lanes; a NaN sticks
         for m in range(0, full, 4):
@@ -145,10 +166,17 @@ if HAVE_NUMBA:
 
     @numba.njit(**_FUSED)
     def _update_row(px, py, x, y, noise, draw, fn, state, scale, reading, offset, half_slope, min_d2,
-                    inv2r, log_w, weights):
+                    inv2r, log_w, weights, counted, key, base):
+        if counted:
+            return weigh_row_counter(px, py, x, y, key, base, scale, reading, offset, half_slope, min_d2, inv2r,
+                                     log_w, weights)
         if draw:
             draw_uniform(fn, state, noise)
         return weigh_row(px, py, x, y, noise, scale, reading, offset, half_slope, min_d2, inv2r, log_w, weights)
+
+    @numba.njit(**_FUSED)
+    def _counter_normals(key, start, out):
+        counter_normals(key, start, out)
 
 
 @_jit
@@ -251,26 +279,35 @@ def _numpy_pass1(px, py, x, y, noise, reading, offset, half_slope, min_d2, inv2r
 
 
 def update_in_place(px, py, x, y, noise, reading, offset, half_slope, min_d2, R, log_w, weights, tmp,
-                    use_numba: bool = True, scale: float = 1.0, draw=None):
+                    use_numba: bool = True, scale: float = 1.0, draw=None, counter=None):
     """One weighting step in place; returns ``(S, Q, Ex, Ey, Er)`` of the sums (Er = sum w (x^2 + y^2)),
     or None if degenerate.
 
     The rand term of (11) is ``scale * noise``. With ``draw = (fn, state)`` (from
     :func:`qbot_runtime.algorithm.vmath.draw_source`) the compiled form first fills
     ``noise`` with the generator's uniform draws, as ``Generator.random(out=noise)`` would.
+    With ``counter = (key, start)`` the rand term's draws are draws start .. start + N - 1
+    of the counter stream ``key`` (computed in the weighing loop; ``noise`` is not read,
+    except by the numpy form, which fills it first).
     ``log_w`` is shifted so its maximum is 0; ``weights`` holds exp(log_w) unnormalised;
     ``tmp`` is a (2, N) scratch buffer used by the numpy form.
     """
     inv2r = 0.5 / R
     if use_numba and HAVE_NUMBA:
         fn, state = draw if draw is not None else (0, 0)
+        key, start = counter if counter is not None else (0, 0)
         peak, s, q, ex, ey, er = _update_row(px, py, x, y, noise, draw is not None, fn, state, scale, reading,
-                                             offset, half_slope, min_d2, inv2r, log_w, weights)
+                                             offset, half_slope, min_d2, inv2r, log_w, weights,
+                                             counter is not None, np.uint64(key), np.uint64(start))
         if not math.isfinite(peak):
             return None
         return s, q, ex, ey, er
     if draw is not None:
         raise ValueError("draw= needs the compiled form")
+    if counter is not None:
+        from qbot_runtime.algorithm.counter_stream import counter_doubles_numpy
+
+        noise[:] = counter_doubles_numpy(counter[0], counter[1], len(noise))
     if scale != 1.0:
         noise = noise * scale
     peak = _numpy_pass1(px, py, x, y, noise, reading, offset, half_slope, min_d2, inv2r, log_w, tmp)
@@ -280,6 +317,18 @@ def update_in_place(px, py, x, y, noise, reading, offset, half_slope, min_d2, R,
     np.exp(log_w, out=weights)
     return (float(weights.sum()), float(weights @ weights), float(weights @ px), float(weights @ py),
             float(weights @ (px * px + py * py)))
+
+
+def counter_normals_into(key: int, start: int, out: np.ndarray, use_numba: bool = True) -> None:
+    """Fill the contiguous float array ``out`` (any shape, in its memory order) with the
+    counter stream's standard normals from draw ``start`` (2 ceil(size / 2) draws)."""
+    flat = out.reshape(-1)
+    if use_numba and HAVE_NUMBA:
+        _counter_normals(np.uint64(key), np.uint64(start), flat)
+        return
+    from qbot_runtime.algorithm.counter_stream import counter_normals_numpy
+
+    flat[:] = counter_normals_numpy(key, start, flat.shape[0])
 
 
 def reseed_indexes(n: int, fraction: float) -> slice:

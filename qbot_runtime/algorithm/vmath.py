@@ -51,6 +51,8 @@ from llvmlite import ir
 from numba import types
 from numba.extending import intrinsic
 
+from qbot_runtime.algorithm.counter_stream import COUNTER_GAMMA, MIX1 as _MIX1, MIX2 as _MIX2
+
 
 @intrinsic
 def f64_bits(typingctx, x):
@@ -180,6 +182,81 @@ def fill_uniform(fn, state, out):
         out[m] = _pcg_double(hi, lo)
     store_u64(state, 0, lo)
     store_u64(state, 1, hi)
+
+
+# -- the counter stream (particle_filter.draws: counter; qbot_runtime.algorithm.counter_stream) ---
+# Draw i of a stream is a pure function of i, so a loop of draws has no chain from one draw to
+# the next: it vectorises, and it fuses into the filter's weighing loop, where its integer
+# multiplies run beside the floating-point divisions.
+_U27, _U30, _U31, _U1 = np.uint64(27), np.uint64(30), np.uint64(31), np.uint64(1)
+_HALF_PI = math.pi / 2.0
+_S = tuple((-1.0) ** j / math.factorial(2 * j + 1) for j in range(8))  # sin x = x (S0 + S1 x^2 + ...)
+_C = tuple((-1.0) ** j / math.factorial(2 * j) for j in range(9))  # cos x = C0 + C1 x^2 + ...
+_S1, _S2, _S3, _S4, _S5, _S6, _S7 = _S[1:]
+_C1, _C2, _C3, _C4, _C5, _C6, _C7, _C8 = _C[1:]
+
+
+@numba.njit(inline="always")
+def counter_double(key, index):
+    """Draw ``index`` (uint64) of the counter stream seeded ``key`` (uint64), on [0, 1)."""
+    z = key + (index + _U1) * COUNTER_GAMMA
+    z = (z ^ (z >> _U30)) * _MIX1
+    z = (z ^ (z >> _U27)) * _MIX2
+    z = z ^ (z >> _U31)
+    return float(np.int64(z >> _U11)) * (1.0 / 9007199254740992.0)
+
+
+@numba.njit(inline="always")
+def cos_sin_turn(u):
+    """(cos 2 pi u, sin 2 pi u) for u in [0, 1), straight-line (vectorisable): the nearest
+    quarter turn q exactly (4u is exact), the rest x = (4u - q) pi/2 in [-pi/4, pi/4] by the
+    Taylor series (to x^15 and x^16: truncation below 1e-16), then the quarter turns."""
+    t = 4.0 * u
+    q = math.floor(t + 0.5)
+    x = (t - q) * _HALF_PI
+    z = x * x
+    sp = _S7
+    sp = sp * z + _S6
+    sp = sp * z + _S5
+    sp = sp * z + _S4
+    sp = sp * z + _S3
+    sp = sp * z + _S2
+    sp = sp * z + _S1
+    s = x + x * (z * sp)
+    cp = _C8
+    cp = cp * z + _C7
+    cp = cp * z + _C6
+    cp = cp * z + _C5
+    cp = cp * z + _C4
+    cp = cp * z + _C3
+    cp = cp * z + _C2
+    cp = cp * z + _C1
+    c = 1.0 + z * cp
+    odd = q == 1.0 or q == 3.0
+    a = s if odd else c
+    b = c if odd else s
+    ca = -a if (q == 1.0 or q == 2.0) else a
+    sb = -b if (q == 2.0 or q == 3.0) else b
+    return ca, sb
+
+
+@numba.njit(inline="always")
+def counter_normals(key, start, out):
+    """out[:] = standard normals by Box-Muller on the counter stream from draw ``start``:
+    pair p takes draws start + 2p (u1) and start + 2p + 1 (u2), r = sqrt(-2 log(1 - u1)),
+    out[2p] = r cos 2 pi u2, out[2p + 1] = r sin 2 pi u2. Uses 2 ceil(len / 2) draws."""
+    n = out.shape[0]
+    for p in range(n // 2):
+        i = start + numba.uint64(2 * p)
+        r = math.sqrt(-2.0 * vlog(1.0 - counter_double(key, i)))
+        c, s = cos_sin_turn(counter_double(key, i + _U1))
+        out[2 * p] = r * c
+        out[2 * p + 1] = r * s
+    if n % 2:
+        i = start + numba.uint64(n - 1)
+        r = math.sqrt(-2.0 * vlog(1.0 - counter_double(key, i)))
+        c, s = cos_sin_turn(counter_double(key, i + _U1))
+        out[n - 1] = r * c
 
 
 def _pcg64_state_address(rng: np.random.Generator) -> int:

@@ -169,6 +169,7 @@ class ParticleFilterSection:
     particles: int = key(10000, "N (Table 2); at most 1e8, and what the machine's memory holds (about 160 bytes a particle)", (lambda v: 0 < v <= MAX_PARTICLES, f"must be in 1..{MAX_PARTICLES}"))
     noise_variance: float = key(5.0, "R of (11) and (12)", (positive, "must be > 0"))
     predict_noise: Literal["uniform", "gaussian", "none"] = key("uniform", "'rand' of (11): uniform on [0,1] (paper), gaussian or none")
+    draws: Literal["generator", "counter"] = key("generator", "where the filter's per-particle draws come from: 'generator' (the robot's numpy generator, one draw after another: the numbers of every earlier version), or 'counter' (a counter-based stream keyed once from that generator: SplitMix64 of the draw's index, computed inside the weighing loop, and the roughening's gaussians by Box-Muller on it; faster, the same statistics, other numbers); the initial cloud, the resampling offset and re-seeds always come from the generator")
     resample_threshold: float = key(0.5, "resample when ESS < this x N; 1.0 resamples every step as the paper's text", (probability, "must be in [0, 1]"))
     resampler: Literal["systematic", "stratified", "multinomial"] = key("systematic", "resampling scheme")
     roughening: float = key(0.2, "K of roughening jitter sigma = K x E x N^(-1/2) after a resample, E the cloud's extent (0 = off); 0.2 keeps the cloud from collapsing while the robots stand still (0.05 left 1 run in 3 of case 1 beyond 0.3 m)", (non_negative, "must be >= 0"))

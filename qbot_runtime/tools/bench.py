@@ -47,8 +47,11 @@ JSON document
 ``pf_us_p50``, ``pf_us_p99``            {N: µs} (keys are strings, as JSON needs)
 ``step_us_p50``, ``step_us_p99``         µs
 ``step_stages``                          {stage: {p50_us, p99_us, mean_us}} of the step (STEP_STAGES)
+``step_counter_*``                       the same with ``particle_filter.draws: counter``
 ``baseline_us_p50``, ``baseline_us_p99`` µs; ``baseline_pf_us_p50`` the project's update
-                                         measured alongside it
+                                         measured alongside it (``baseline_pf_counter_*``:
+                                         with draws counter, alongside too;
+                                         ``speedup_counter_vs_baseline``)
 ``speedup_vs_baseline``                  baseline median / project median, same process
 ``sil_rtf``                              {variant: {robot count: simulated s per wall s}}
 ``sil_us_per_tick``                      {backend: {robot count: µs}}
@@ -129,9 +132,10 @@ class BenchPlan:
     #: larger teams for the batch world on one thread only (World would take hours): is the
     #: cost per tick still linear in robots x particles?
     scale: tuple[SilCase, ...] = (SilCase(150, 1000, 0.5), SilCase(250, 1000, 0.5))
-    #: case 1 in every core's process at once, one thread each (as a sweep runs it): the
-    #: throughput a sweep's prediction uses; 0 s: not measured
-    sweep_duration: float = 2.0
+    #: case 1 in every core's process at once, one thread each (as a sweep runs it), for the
+    #: case's whole 20 s (the rate changes over a run): the throughput a sweep's prediction
+    #: uses; 0 s: not measured
+    sweep_duration: float = 20.0
     sil_warmup_steps: int = 10
     dt: float = 0.001
     seed: int = 0
@@ -179,7 +183,8 @@ class BenchPlan:
 
 
 # -- scenarios -------------------------------------------------------------------------
-def bench_scenario(robots: int, particles: int, duration: float = 1.0, dt: float = 0.001):
+def bench_scenario(robots: int, particles: int, duration: float = 1.0, dt: float = 0.001,
+                   draws: str = "generator"):
     """Case 1 of the paper (the config defaults are Tables 1 and 2) with ``robots`` robots.
 
     The team starts on a 1.5 m grid of ten robots a row from (3, 3), each robot's formation
@@ -197,7 +202,7 @@ def bench_scenario(robots: int, particles: int, duration: float = 1.0, dt: float
             for k, (c, r) in enumerate(l_shape[:min(robots, 3)])]
     data = {"name": f"bench_{robots}x{particles}", "source": [15.0, 15.0], "robots": team,
             "sim": {"dt": dt, "duration": duration, "record_every": max(dt, 0.05)},
-            "particle_filter": {"particles": particles}}
+            "particle_filter": {"particles": particles, "draws": draws}}
     rows = math.ceil(robots / 10)
     if rows > 17:  # more than 170 robots: the arena grows north so the grid (the same density) fits
         data["arena"] = {"x_min": 0.0, "x_max": 30.0, "y_min": 0.0, "y_max": 3.0 + 1.5 * rows + 3.0}
@@ -247,7 +252,7 @@ def _measure_pf(spec: dict) -> dict:
     from qbot_runtime.algorithm.signal_model import SignalModel
 
     n, calls, warm = spec["particles"], spec["calls"], spec["warmup"]
-    sc = bench_scenario(3, n, dt=spec["dt"])
+    sc = bench_scenario(3, n, dt=spec["dt"], draws=spec.get("draws", "generator"))
     rng = np.random.default_rng(spec["seed"])
     _, hands, values = _readings(sc, calls + warm, rng)
     pf = ParticleFilter(sc.particle_filter, sc.arena, SignalModel.from_config(sc.field), rng)
@@ -277,7 +282,7 @@ def _measure_step(spec: dict) -> dict:
 
     n, calls, warm = spec["particles"], spec["calls"], spec["warmup"]
     dt = spec["dt"]
-    sc = bench_scenario(3, n, dt=dt)
+    sc = bench_scenario(3, n, dt=dt, draws=spec.get("draws", "generator"))
     steps = calls + warm
     rng = np.random.default_rng(spec["seed"])
     path, _, values = _readings(sc, steps, rng)
@@ -330,12 +335,14 @@ def _measure_baseline(spec: dict) -> dict:
     _, hands, values = _readings(sc, calls + warm, rng)
     model = SignalModel.from_config(sc.field)
     pf = ParticleFilter(sc.particle_filter, sc.arena, model, np.random.default_rng(spec["seed"] + 1))
+    sc_c = bench_scenario(3, n, dt=spec["dt"], draws="counter")
+    pf_c = ParticleFilter(sc_c.particle_filter, sc_c.arena, model, np.random.default_rng(spec["seed"] + 1))
     base_rng = np.random.default_rng(spec["seed"] + 2)
     cloud = base_rng.uniform(pf.lo, pf.hi, size=(n, 2))
     R = sc.particle_filter.noise_variance
     kind = sc.particle_filter.predict_noise
     clock = time.perf_counter_ns
-    base_ns, own_ns = [], []
+    base_ns, own_ns, counter_ns = [], [], []
     for k in range(calls + warm):
         x, o = hands[k], float(values[k])
         t0 = clock()
@@ -343,13 +350,17 @@ def _measure_baseline(spec: dict) -> dict:
         t1 = clock()
         pf.update(x, o)
         t2 = clock()
+        pf_c.update(x, o)
+        t3 = clock()
         if k >= warm:
             base_ns.append(t1 - t0)
             own_ns.append(t2 - t1)
+            counter_ns.append(t3 - t2)
     b50, b99 = _percentiles(base_ns)
     o50, o99 = _percentiles(own_ns)
+    c50, c99 = _percentiles(counter_ns)
     return {"us_p50": b50, "us_p99": b99, "pf_us_p50": o50, "pf_us_p99": o99, "calls": calls,
-            "speedup": b50 / o50}
+            "speedup": b50 / o50, "pf_counter_us_p50": c50, "pf_counter_us_p99": c99, "speedup_counter": b50 / c50}
 
 
 def _backend(name: str):
@@ -629,12 +640,18 @@ def run_benchmarks(quick: bool = False, progress: Callable[[str], None] | None =
             {**base, "kind": "step", "particles": plan.step_particles, "calls": plan.step_calls})
     doc["step_us_p50"], doc["step_us_p99"], doc["step_particles"] = r["us_p50"], r["us_p99"], plan.step_particles
     doc["step_stages"] = r["stages"]
+    r = run(f"step_counter_{plan.step_particles}",
+            {**base, "kind": "step", "particles": plan.step_particles, "calls": plan.step_calls, "draws": "counter"})
+    doc["step_counter_us_p50"], doc["step_counter_us_p99"] = r["us_p50"], r["us_p99"]
+    doc["step_counter_stages"] = r["stages"]
     r = run(f"baseline_{plan.baseline_particles}",
             {**base, "kind": "baseline", "particles": plan.baseline_particles, "calls": plan.baseline_calls})
     doc["baseline_us_p50"], doc["baseline_us_p99"] = r["us_p50"], r["us_p99"]
     doc["baseline_pf_us_p50"], doc["baseline_pf_us_p99"] = r["pf_us_p50"], r["pf_us_p99"]
     doc["baseline_particles"] = plan.baseline_particles
     doc["speedup_vs_baseline"] = r["speedup"]
+    doc["baseline_pf_counter_us_p50"], doc["baseline_pf_counter_us_p99"] = r["pf_counter_us_p50"], r["pf_counter_us_p99"]
+    doc["speedup_counter_vs_baseline"] = r["speedup_counter"]
     doc["sil_rtf"], doc["sil_us_per_tick"], doc["sil_cases"] = {}, {}, []
     doc["sil_backends_missing"] = []
     variants = []  # (key, backend, threads): the batch world on one core and on all of them
@@ -718,12 +735,19 @@ def format_bench(doc: dict) -> str:
                  f"{doc['step_us_p50']:>12.1f}{doc['step_us_p99']:>12.1f}")
     for name, st in doc.get("step_stages", {}).items():
         lines.append(f"{'  ' + name:<28}{st['p50_us']:>12.1f}{st['p99_us']:>12.1f}   mean {st['mean_us']:.1f}")
+    if "step_counter_us_p50" in doc:
+        lines.append(f"{'  ... draws: counter':<28}{doc['step_counter_us_p50']:>12.1f}{doc['step_counter_us_p99']:>12.1f}")
     lines.append(f"{'paper (11)-(14), N = ' + format(doc['baseline_particles'], ','):<28}"
                  f"{doc['baseline_us_p50']:>12.1f}{doc['baseline_us_p99']:>12.1f}")
     lines.append(f"{'  project update alongside':<28}{doc['baseline_pf_us_p50']:>12.1f}"
                  f"{doc['baseline_pf_us_p99']:>12.1f}")
+    if "baseline_pf_counter_us_p50" in doc:
+        lines.append(f"{'  ... draws: counter':<28}{doc['baseline_pf_counter_us_p50']:>12.1f}"
+                     f"{doc['baseline_pf_counter_us_p99']:>12.1f}")
     lines.append(f"speed-up of the project's update over the paper transcription: "
-                 f"{doc['speedup_vs_baseline']:.2f}x")
+                 f"{doc['speedup_vs_baseline']:.2f}x"
+                 + (f" ({doc['speedup_counter_vs_baseline']:.2f}x with draws: counter)"
+                    if "speedup_counter_vs_baseline" in doc else ""))
     lines.append("")
     lines.append(format_sil_table(doc["sil_cases"]))
     if doc.get("sweep"):

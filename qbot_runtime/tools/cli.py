@@ -228,7 +228,7 @@ def _parser() -> argparse.ArgumentParser:
                    help="results.jsonl is appended as runs finish; a rerun skips finished runs (default: none)")
     w.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE", help=SET_HELP)
     w.add_argument("--bench", type=Path, default=None, metavar="JSON",
-                   help="a `qbot bench --json` file: say what its sweep throughput predicted for these runs")
+                   help="a `qbot bench --json` file: say what its sweep throughput predicted for these runs (default: none)")
 
     f = sub.add_parser("preflight", help="open every device of a robot config, report what answered")
     f.add_argument("robot_config", help="robot YAML, e.g. one written by `qbot emulate`")

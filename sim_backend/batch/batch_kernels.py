@@ -117,7 +117,7 @@ def pf_readings(hand, log_d2_sensor, sensor_noise, offset, half_slope, readings,
 
 @numba.njit(**PK._FUSED)
 def pf_rows(ctrl, helper, P, hand, noise, draw, fns, states, scale, readings, active, offset, half_slope,
-            min_d2, inv2r, log_w, weights, ess_min, sums, estimate, code):
+            min_d2, inv2r, log_w, weights, ess_min, sums, estimate, code, counted, keys, drawn):
     """(11)-(14) for every active robot, the rows shared by :class:`.row_threads.RowThreads`.
 
     Row i is :func:`qbot_runtime.algorithm.pf_kernels.weigh_row` of robot i's filter (with ``draw``,
@@ -125,13 +125,15 @@ def pf_rows(ctrl, helper, P, hand, noise, draw, fns, states, scale, readings, ac
     bits as RobotCore's filter, whichever thread computes it. Then per robot ``code``:
     0 = estimate (14) in expectation, Ex/S, Ey/S, written to ``estimate``; 1 = ESS = S^2/Q
     fell below ``ess_min``: resample; 2 = degenerate weights: start again; -1 = no update.
-    ``sums[i]`` = (S, Q, Ex, Ey, Er).
+    ``sums[i]`` = (S, Q, Ex, Ey, Er). With ``counted`` (``particle_filter.draws: counter``,
+    uniform noise) row i's rand term is draws ``drawn[i]`` .. ``drawn[i] + N - 1`` of robot
+    i's counter stream ``keys[i]``, computed in the weighing loop, and ``drawn[i]`` moves on.
     """
     n = log_w.shape[0]
     i = claim(ctrl, n, helper)
     while i >= 0:
         _pf_row(i, P, hand, noise, draw, fns, states, scale, readings, active, offset, half_slope,
-                min_d2, inv2r, log_w, weights, ess_min, sums, estimate, code)
+                min_d2, inv2r, log_w, weights, ess_min, sums, estimate, code, counted, keys, drawn)
         row_done(ctrl)
         i = claim(ctrl, n, helper)
     finish(ctrl, n, helper)
@@ -139,14 +141,21 @@ def pf_rows(ctrl, helper, P, hand, noise, draw, fns, states, scale, readings, ac
 
 @numba.njit(inline="always")
 def _pf_row(i, P, hand, noise, draw, fns, states, scale, readings, active, offset, half_slope, min_d2,
-            inv2r, log_w, weights, ess_min, sums, estimate, code):
+            inv2r, log_w, weights, ess_min, sums, estimate, code, counted, keys, drawn):
     if not active[i]:
         code[i] = -1
         return
-    if draw:
-        PK.draw_uniform(fns[i], states[i], noise[i])
-    peak, s, q, ex, ey, er = PK.weigh_row(P[i, 0], P[i, 1], hand[i, 0], hand[i, 1], noise[i], scale,
-                                      readings[i], offset, half_slope, min_d2, inv2r, log_w[i], weights[i])
+    if counted:  # ParticleFilter's counter kernel, the uniforms of (11) in its loop
+        base = drawn[i]
+        drawn[i] = base + np.uint64(log_w.shape[1])
+        peak, s, q, ex, ey, er = PK.weigh_row_counter(P[i, 0], P[i, 1], hand[i, 0], hand[i, 1], keys[i], base,
+                                                      scale, readings[i], offset, half_slope, min_d2, inv2r,
+                                                      log_w[i], weights[i])
+    else:
+        if draw:
+            PK.draw_uniform(fns[i], states[i], noise[i])
+        peak, s, q, ex, ey, er = PK.weigh_row(P[i, 0], P[i, 1], hand[i, 0], hand[i, 1], noise[i], scale,
+                                              readings[i], offset, half_slope, min_d2, inv2r, log_w[i], weights[i])
     if not math.isfinite(peak):
         code[i] = 2
         return

@@ -46,7 +46,11 @@ a PCG64 stepped inline, others called through their ``next_double``), gaussian o
 Which thread computes a row changes no draw and no number. ``noise_streams="batch"`` draws
 the whole (n, N) block in one call from one extra generator, an SFC64 (about 1.5 ns a
 double): reproducible, but a different run from World's.
-Resampling and roughening always draw from the robot's own generator.
+Resampling and roughening draw from the robot's own generator. With
+``particle_filter.draws: counter`` each robot's counter stream (keyed from its generator after
+its prior, as ParticleFilter keys it) gives the rand term of (11) inside the row kernel and
+the roughening's gaussians, draw for draw as World's filters take them (the batch noise
+stream is then not used).
 
 Equivalence with World
 ----------------------
@@ -79,7 +83,9 @@ from qbot_runtime.config.scenario import Scenario
 from qbot_runtime.errors import ConfigError
 from qbot_runtime.algorithm.event_trigger import communication_frequency
 from qbot_runtime.algorithm.graph import spectral_norm
-from qbot_runtime.algorithm.pf_kernels import cloud_spread, gather, jitter, reseed_indexes, resample_systematic
+from qbot_runtime.algorithm.counter_stream import new_key
+from qbot_runtime.algorithm.pf_kernels import (cloud_spread, counter_normals_into, gather, jitter, reseed_indexes,
+                                               resample_systematic)
 from qbot_runtime.algorithm.resampling import RESAMPLERS
 from qbot_runtime.algorithm.signal_model import SignalModel
 from qbot_runtime.algorithm.vmath import draw_source
@@ -244,6 +250,11 @@ class BatchWorld:
         self.pf_reseeds = np.zeros(n, np.int64)
         for i in range(n):
             self._reset_pf(i)
+        # draws 'counter': each robot's counter stream, keyed from its generator after the
+        # prior (ParticleFilter's order), and the index of its next draw
+        self.counted = pfc.draws == "counter"
+        self._stream_keys = np.array([new_key(rng) if self.counted else 0 for rng in self.pf_rngs], np.uint64)
+        self._drawn = np.zeros(n, np.uint64)
         self.model = SignalModel.from_config(sc.field)
         self.source = np.asarray(sc.source, float)
         self.R = pfc.noise_variance
@@ -258,7 +269,8 @@ class BatchWorld:
         self._draw_fn = addresses[:, 0].copy()  #: each robot's generator, drawn from in the kernel
         self._draw_state = addresses[:, 1].copy()
         self._noise_scale = 0.0 if pfc.predict_noise == "none" else math.sqrt(self.R)
-        self._draw_in_kernel = pfc.predict_noise == "uniform" and self.batch_rng is None
+        self._draw_in_kernel = pfc.predict_noise == "uniform" and self.batch_rng is None and not self.counted
+        self._counted_in_kernel = pfc.predict_noise == "uniform" and self.counted
         self._ess_min = pfc.resample_threshold * N
         self._active = np.zeros(n, bool)
         self._code = np.zeros(n, np.int64)
@@ -273,7 +285,8 @@ class BatchWorld:
             self.P, self.hand, self.noise, bool(self._draw_in_kernel), self._draw_fn, self._draw_state,
             float(self._noise_scale), self._readings, self._active, float(mdl.offset),
             float(mdl._half_slope), float(mdl._min_d2), 0.5 / self.R, self.log_w, self.weights,
-            float(self._ess_min), self._sums, self.estimate, self._code), self.threads, rows=n)
+            float(self._ess_min), self._sums, self.estimate, self._code, bool(self._counted_in_kernel),
+            self._stream_keys, self._drawn), self.threads, rows=n)
         self.threads = self._rows.threads
         #: keeps the helpers only while they make the ticks faster (threads_used, thread_note)
         self.thread_choice = ThreadChoice(self._rows)
@@ -412,7 +425,13 @@ class BatchWorld:
         self.pf_resamples[i] += 1
         if pfc.roughening > 0 or pfc.min_jitter > 0:
             sigma = np.maximum(self._rough * np.asarray(ext), pfc.min_jitter)
-            jitter(p, rng.standard_normal(out=self._z), sigma, self.lo, self.hi)
+            if self.counted:  # ParticleFilter's Box-Muller pairs, one a particle
+                counter_normals_into(int(self._stream_keys[i]), int(self._drawn[i]), self._z)
+                self._drawn[i] += np.uint64(2 * self.N)
+                z = self._z
+            else:
+                z = rng.standard_normal(out=self._z)
+            jitter(p, z, sigma, self.lo, self.hi)
         self.estimate[i] = p.mean(axis=1)  # (14)
         self.spread[i] = cloud_spread(p, self.estimate[i])
 
@@ -454,8 +473,12 @@ class BatchWorld:
         draw = self._draw_in_kernel
         if not active.all():
             self.pf_skipped += ~active
-        if kind != "none" and not draw:
-            if self.batch_rng is not None:
+        if kind != "none" and not draw and not self._counted_in_kernel:
+            if self.counted:  # gaussian on the counter streams, row by row, as ParticleFilter
+                for i in np.flatnonzero(active):
+                    counter_normals_into(int(self._stream_keys[i]), int(self._drawn[i]), self.noise[i])
+                    self._drawn[i] += np.uint64(2 * ((self.N + 1) // 2))
+            elif self.batch_rng is not None:
                 self._draw_predict_noise()
             else:  # gaussian: numpy's draws, row by row, for the filters that update
                 for i in np.flatnonzero(active):
