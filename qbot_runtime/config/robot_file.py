@@ -6,10 +6,10 @@ One file per robot (``robot1.yaml``)::
     scenario: paper_experiment.yaml       # the team's scenario, relative to this file
     overrides: ["trigger.heartbeat=0.5"]  # optional, as `qbot sim --set`
     devices:
-      radio: xbee:///dev/ttyUSB0?baud=115200&mode=api2
+      radio: xbee:///dev/qbot-radio?baud=115200&mode=api2
       mocap: natnet://192.168.1.10?rigid_body=qbot1&up=y&multicast=239.255.42.99
-      sensor: serial-sensor:///dev/ttyACM0?baud=115200
-      base: kobuki:///dev/ttyUSB1
+      sensor: serial-sensor:///dev/qbot-sensor?baud=115200
+      base: kobuki:///dev/qbot-base
     security:
       key_file: team.key                  # 32-byte MAVLink 2 signing key, relative to this file
       allow_unsigned: false

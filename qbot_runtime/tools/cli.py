@@ -5,6 +5,7 @@
     qbot config-keys
     qbot emulate CONFIG --out DIR [--base kobuki|create] [--natnet-version 4.1] [--duration S]
     qbot preflight ROBOT_CONFIG [--json PATH]
+    qbot devices [--name PORT=ROLE ...] [--udev FILE] [--json PATH]
     qbot run ROBOT_FILE [--robot ID] [--log PATH] [--duration S] [--realtime] [--cpus LIST]
     qbot log info FILE | qbot log export FILE --format csv|parquet|tlog [--channels ...]
     qbot replay FILE
@@ -238,6 +239,14 @@ def _parser() -> argparse.ArgumentParser:
     f.add_argument("--listen", type=_seconds_or_zero, default=None, metavar="S",
                    help="listen on the radio at least S s for other robots: one id from two sources, this robot's "
                         "own id, a clock beyond security.max_age fail the check (default: as long as --wait; 0: off)")
+
+    d = sub.add_parser("devices", help="list the serial ports, what each looks like; write udev rules for stable names")
+    d.add_argument("--name", action="append", default=[], metavar="PORT=ROLE",
+                   help="give a port (its device or USB serial number) a role: radio, base or sensor "
+                        "(repeatable; default: the ports whose role is clear from their USB strings)")
+    d.add_argument("--udev", type=Path, default=None, metavar="FILE",
+                   help="write udev rules naming the ports /dev/qbot-radio, /dev/qbot-base, /dev/qbot-sensor (default: none)")
+    d.add_argument("--json", type=Path, default=None, metavar="PATH", help="write the list as JSON (default: none)")
     return p
 
 
@@ -718,13 +727,49 @@ def cmd_preflight(args) -> int:
     return 0 if all(r.ok for r in reports) else 1
 
 
+def cmd_devices(args) -> int:
+    from qbot_runtime.tools.devices import assign, format_devices, list_devices, robot_file_lines, to_data, udev_rules
+
+    ports = list_devices()
+    print(format_devices(ports))
+    names = {}
+    for item in args.name:
+        key, sep, role = item.rpartition("=")
+        if not sep or not key:
+            raise ConfigError(f"expects PORT=ROLE, got {item!r}", source="--name")
+        names[key] = role.strip()
+    try:
+        chosen = assign(ports, names)
+    except ValueError as exc:
+        raise ConfigError(str(exc), source="--name") from None
+    if chosen:
+        print("\nwith the udev rules, a robot file names them:\ndevices:")
+        print("\n".join(robot_file_lines(chosen)))
+    missing = [r for r in ("radio", "base", "sensor") if r not in chosen]
+    if missing:
+        print(f"\nno port taken as {', '.join(missing)} (none looks like one, or several do: --name PORT=ROLE)")
+    if args.udev is not None:
+        if not chosen:
+            raise ConfigError("no port has a role: nothing to write (--name PORT=ROLE)", source="--udev")
+        try:
+            text = udev_rules(chosen)
+        except ValueError as exc:
+            raise ConfigError(str(exc), source="--udev") from None
+        _write(args.udev, text)
+        print(f"wrote {args.udev} (install it as docs/udev.md says)")
+    if args.json is not None:
+        _write(args.json, json.dumps({"ports": to_data(ports), "roles": {r: p.device for r, p in chosen.items()}},
+                                     indent=2) + "\n")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     handler = {"sim": cmd_sim, "check-gains": cmd_check_gains, "config-keys": cmd_config_keys,
                "emulate": cmd_emulate, "preflight": cmd_preflight, "bench": cmd_bench,
                "sweep": cmd_sweep, "run": cmd_run, "log": cmd_log, "replay": cmd_replay,
                "report": cmd_report, "sil": cmd_sil, "station": cmd_station, "estop": cmd_estop,
-               "live-view": cmd_live_view}[args.command]
+               "live-view": cmd_live_view, "devices": cmd_devices}[args.command]
     try:
         return handler(args)
     except BrokenPipeError:  # `qbot config-keys | head`: the reader left; say nothing more
