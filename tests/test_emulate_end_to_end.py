@@ -54,9 +54,16 @@ def test_preflight_passes_against_the_emulators(emulation, tmp_path):
         base = reports[3].info  # opened as qbot run opens it: behind its guard process
         assert base["guard_pid"] > 0 and base["guard_timeout"] == 0.2 and base["battery_v"] > 0
     out = tmp_path / "pf.json"
-    assert main(["preflight", str(emulation.robot_files[2]), "--json", str(out)]) == 0
+    rc = main(["preflight", str(emulation.robot_files[2]), "--json", str(out), "--log-dir", str(tmp_path)])
     doc = json.loads(out.read_text())
-    assert doc["ok"] is True and doc["robot"] == 2
+    assert doc["devices_ok"] is True and doc["robot"] == 2
+    # and the computer's own checks: the emulated devices' files, this machine's clock and disk
+    host = {(h["kind"], h["info"].get("device")): h for h in doc["host"]}
+    assert {k for k in host} == {("access", "radio"), ("access", "sensor"), ("access", "base"),
+                                 ("clock", None), ("disk", None)}
+    assert all(h["ok"] for k, h in host.items() if k[0] in ("access", "disk"))
+    assert doc["ok"] is host[("clock", None)]["ok"]  # a clock no daemon set fails the check, and only it
+    assert rc == (0 if doc["ok"] else 1)
 
 
 def _edited(path, tmp_path, overrides=(), **devices):

@@ -6,6 +6,7 @@
     qbot emulate CONFIG --out DIR [--base kobuki|create] [--natnet-version 4.1] [--duration S]
     qbot preflight ROBOT_CONFIG [--json PATH]
     qbot devices [--name PORT=ROLE ...] [--udev FILE] [--json PATH]
+    qbot service install|status|logs|uninstall ROBOT_FILE [--user] [--dir DIR] [--cpus LIST] [--out DIR]
     qbot run ROBOT_FILE [--robot ID] [--log PATH] [--duration S] [--realtime] [--cpus LIST]
     qbot log info FILE | qbot log export FILE --format csv|parquet|tlog [--channels ...]
     qbot replay FILE
@@ -239,6 +240,22 @@ def _parser() -> argparse.ArgumentParser:
     f.add_argument("--listen", type=_seconds_or_zero, default=None, metavar="S",
                    help="listen on the radio at least S s for other robots: one id from two sources, this robot's "
                         "own id, a clock beyond security.max_age fail the check (default: as long as --wait; 0: off)")
+
+    f.add_argument("--log-dir", type=Path, default=OUT / "logs", metavar="DIR",
+                   help=f"where the trial's logs go: its disk must hold them (default: {OUT}/logs)")
+    f.add_argument("--duration", type=_seconds, default=None, metavar="S",
+                   help="the trial's length, for the disk check (default: the scenario's sim.duration)")
+
+    sv = sub.add_parser("service", help="run a robot as a systemd service: starts at boot, waits for the station")
+    sv.add_argument("action", choices=["install", "status", "logs", "uninstall"], help="what to do with the robot's unit")
+    sv.add_argument("robot_config", help="the robot file (robot<ID>.yaml); it must have a station section")
+    sv.add_argument("--user", action="store_true", help="a user unit (~/.config/systemd/user) instead of a system one "
+                    "(default: system, which needs sudo; real-time priority by capability)")
+    sv.add_argument("--dir", type=Path, default=None, metavar="DIR",
+                    help="working folder: trial logs go to DIR/out/logs (default: the robot file's folder)")
+    sv.add_argument("--cpus", default="1", metavar="LIST", help="qbot run --cpus: the CPUs of the loop (default: 1)")
+    sv.add_argument("--out", type=Path, default=None, metavar="DIR",
+                    help="install: write the unit into DIR and do not enable it, e.g. to review it (default: systemd's folder)")
 
     d = sub.add_parser("devices", help="list the serial ports, what each looks like; write udev rules for stable names")
     d.add_argument("--name", action="append", default=[], metavar="PORT=ROLE",
@@ -713,18 +730,45 @@ def cmd_sweep(args) -> int:
 
 
 def cmd_preflight(args) -> int:
-    from qbot_runtime.tools.preflight import format_reports, run_preflight
+    from qbot_runtime.tools.host_checks import host_reports
+    from qbot_runtime.tools.preflight import KINDS, format_host, format_reports, run_preflight
     from qbot_runtime.config.robot_file import load_robot_config
 
     rc = load_robot_config(args.robot_config)
     reports = run_preflight(rc, wait_s=args.wait, listen_s=args.listen)
+    sim = rc.scenario.sim
+    duration = args.duration if args.duration is not None else sim.duration
+    host = host_reports({k: getattr(rc.devices, k) for k in KINDS}, args.log_dir, duration, 1.0 / sim.dt)
     print(format_reports(rc, reports))
+    print(format_host(host))
+    ok = all(r.ok for r in reports) and all(r.ok for r in host)
     if args.json is not None:
-        doc = {"robot": rc.robot_id, "ok": all(r.ok for r in reports),
-               "devices": [{"kind": r.kind, "url": r.url, "ok": r.ok, "info": r.info, "error": r.error}
-                           for r in reports]}
+        def rows(rs):
+            return [{"kind": r.kind, "url": r.url, "ok": r.ok, "info": r.info, "error": r.error} for r in rs]
+
+        doc = {"robot": rc.robot_id, "ok": ok, "devices_ok": all(r.ok for r in reports),
+               "devices": rows(reports), "host": rows(host)}
         _write(args.json, json.dumps(doc, indent=2, default=str) + "\n")
-    return 0 if all(r.ok for r in reports) else 1
+    return 0 if ok else 1
+
+
+def cmd_service(args) -> int:
+    from qbot_runtime.tools import service
+
+    if args.action == "install":
+        path = service.install(args.robot_config, args.user, args.dir, args.cpus, dest=args.out)
+        scope = "--user " if args.user else ""
+        print(f"wrote {path}")
+        if args.out is None:
+            print(f"enabled: it starts at {'login' if args.user else 'boot'}; now: systemctl {scope}start {path.name}")
+        return 0
+    if args.action == "status":
+        print(service.status(args.robot_config, args.user), end="")
+    elif args.action == "logs":
+        print(service.logs(args.robot_config, args.user), end="")
+    else:
+        print(f"removed {service.uninstall(args.robot_config, args.user)}")
+    return 0
 
 
 def cmd_devices(args) -> int:
@@ -769,7 +813,7 @@ def main(argv: list[str] | None = None) -> int:
                "emulate": cmd_emulate, "preflight": cmd_preflight, "bench": cmd_bench,
                "sweep": cmd_sweep, "run": cmd_run, "log": cmd_log, "replay": cmd_replay,
                "report": cmd_report, "sil": cmd_sil, "station": cmd_station, "estop": cmd_estop,
-               "live-view": cmd_live_view, "devices": cmd_devices}[args.command]
+               "live-view": cmd_live_view, "devices": cmd_devices, "service": cmd_service}[args.command]
     try:
         return handler(args)
     except BrokenPipeError:  # `qbot config-keys | head`: the reader left; say nothing more

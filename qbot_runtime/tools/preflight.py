@@ -349,3 +349,17 @@ def format_reports(rc: RobotConfig, reports: list[DeviceReport]) -> str:
     bad = [r.kind for r in reports if not r.ok]
     lines.append("all devices answered" if not bad else f"missing or failing: {', '.join(bad)}")
     return "\n".join(lines)
+
+
+def format_host(reports: list[DeviceReport]) -> str:
+    """The computer's checks (:mod:`qbot_runtime.tools.host_checks`) as lines."""
+    lines = ["this computer:"]
+    for r in reports:
+        status = "ok  " if r.ok else "FAIL"
+        detail = ", ".join(f"{k}={v:.1f}" if isinstance(v, float) else f"{k}={v}" for k, v in r.info.items())
+        lines.append(f"  [{status}] {r.kind:<6} {r.url}" + (f"  ({detail})" if detail else ""))
+        if r.error:
+            lines.append(f"           {r.error}")
+    bad = [r.kind for r in reports if not r.ok]
+    lines.append("the computer is ready" if not bad else f"the computer is not ready: {', '.join(dict.fromkeys(bad))}")
+    return "\n".join(lines)
