@@ -9,6 +9,7 @@
     qbot service install|status|logs|uninstall ROBOT_FILE [--user] [--dir DIR] [--cpus LIST] [--out DIR]
     qbot run ROBOT_FILE [--robot ID] [--log PATH] [--duration S] [--realtime] [--cpus LIST]
     qbot log info FILE | qbot log export FILE --format csv|parquet|tlog [--channels ...]
+    qbot log rotate DIR --keep N (--to DIR | --delete)
     qbot replay FILE
     qbot report DIR [--json PATH] [--plot DIR]
     qbot sil CONFIG [--duration S] [--out DIR]
@@ -161,6 +162,12 @@ def _parser() -> argparse.ArgumentParser:
     lm.add_argument("--clock-tolerance", type=float, default=0.05, metavar="S",
                     help="warn when a robot's clock is off by more than S seconds beyond what the "
                          "measurement can tell (default: 0.05)")
+    lr = lsub.add_parser("rotate", help="move the trial logs older than the newest N out of a log folder "
+                                        "(or delete them, saying each); never done without this command")
+    lr.add_argument("dir", help="the log folder, e.g. out/logs")
+    lr.add_argument("--keep", type=int, required=True, metavar="N", help="how many of the newest logs stay")
+    lr.add_argument("--to", type=Path, default=None, metavar="DIR", help="move the older logs into DIR (default: none)")
+    lr.add_argument("--delete", action="store_true", help="delete the older logs instead, each named (default: off)")
     lsub.add_parser("dialect", help="install the qbot MAVLink dialect into pymavlink, for "
                                     "'mavlogdump.py --dialect qbot FILE.tlog' (tlog exports do it too)")
 
@@ -545,6 +552,11 @@ def cmd_log(args) -> int:
             from qbot_runtime.tools.plots import plot_team
 
             print(f"wrote {plot_team(res.out, args.plot)}")
+        return 0
+    elif args.log_command == "rotate":
+        from qbot_runtime.logs.rotate import rotate
+
+        print(rotate(args.dir, args.keep, args.to, args.delete).describe())
         return 0
     elif args.log_command == "dialect":
         from qbot_runtime.comm import tool_dialect

@@ -152,6 +152,13 @@ def disk_report(log_dir: str | Path, duration_s: float, rate_hz: float) -> Devic
     except OSError as exc:
         return DeviceReport("disk", str(log_dir), False, error=f"cannot read the free space ({exc.strerror})")
     ok, info, why = disk_verdict(free, duration_s, rate_hz)
+    from qbot_runtime.logs.rotate import trial_logs
+
+    logs = trial_logs(log_dir)
+    info["logs"] = len(logs)
+    info["logs_mb"] = sum(f.stat().st_size for f in logs) / 1e6
+    if not ok and logs:
+        why += f"; {len(logs)} logs here ({info['logs_mb']:.1f} MB): qbot log rotate {log_dir} --keep N --to DIR"
     return DeviceReport("disk", str(log_dir), ok, info, why)
 
 
