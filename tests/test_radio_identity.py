@@ -233,6 +233,37 @@ def test_listen_reports_senders_and_fails_on_two_sources_the_own_id_and_a_far_cl
             r.close()
 
 
+def test_listen_fails_on_a_robot_running_another_version(group):
+    """QBOT_INFO carries a robot's qbot-runtime version: another one on the air fails the check."""
+    from qbot_runtime.comm.station_messages import RobotInfo
+    from qbot_runtime.runtime.robot_runtime import software_version
+
+    rx, tx2, tx3 = (open_device("radio", group) for _ in range(3))
+    try:
+        two, three = MavlinkCodec(2, key=KEY), MavlinkCodec(3, key=KEY)
+        stop = threading.Event()
+
+        def send():  # as robots do: their QBOT_INFO every so often while preflight listens
+            while not stop.is_set():
+                tx2.send(two.encode(RobotInfo(2, 5, "9.9.9", "robot2.mcap")))
+                tx3.send(three.encode(RobotInfo(3, 5, software_version()[:8], "robot3.mcap")))
+                stop.wait(0.02)
+
+        sender = threading.Thread(target=send, daemon=True)
+        sender.start()
+        try:
+            report = listen(rx, MavlinkCodec(1, key=KEY, team=(1, 2, 3), start=time.time() - 10.0), 0.5)
+        finally:
+            stop.set()
+            sender.join()
+        versions = {h.robot_id: h.version for h in report.heard}
+        assert versions == {2: "9.9.9", 3: software_version()[:8]}
+        assert len(report.problems) == 1 and "robot 2" in report.problems[0] and "9.9.9" in report.problems[0]
+    finally:
+        for r in (rx, tx2, tx3):
+            r.close()
+
+
 def test_preflight_fails_when_two_robots_share_an_id_on_the_emulated_air(tmp_path):
     from sim_backend.emulators.emulate import Emulation
 

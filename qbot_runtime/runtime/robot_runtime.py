@@ -488,7 +488,7 @@ class RobotRuntime:
             self._send(self._status(t, out, dec))
             self._statuses += 1
             if self._statuses % self._info_every == 1 or self._info_every == 1:
-                self._send(RobotInfo(self.id, int(time.time() - self._start_wall), _version(),
+                self._send(RobotInfo(self.id, int(time.time() - self._start_wall), software_version(),
                                      self.log_path.name if self.log_path else ""))
 
     def _status(self, t: float, out: TickOutput, dec, phase: Phase | None = None) -> RobotStatus:
@@ -714,7 +714,8 @@ def run_robot(rc: RobotConfig, *, log_path=None, duration=None, realtime=False, 
 
 
 @functools.lru_cache(maxsize=1)
-def _version() -> str:
+def software_version() -> str:
+    """The installed qbot-runtime's version, as a robot's QBOT_INFO reports it."""
     from importlib.metadata import PackageNotFoundError, version
 
     try:

@@ -55,6 +55,7 @@ class HeardSender:
     accepted: int = 0  #: of those, what ``qbot run`` would take
     stale: int = 0  #: beyond ``security.max_age``
     clock_offset_ms: tuple[float, float] | None = None  #: (min, max) of this clock minus the sender's, ms
+    version: str | None = None  #: the qbot-runtime version its QBOT_INFO reports, if one was heard
 
 
 @dataclass
@@ -80,6 +81,7 @@ def listen(radio, codec, seconds: float, *, until: threading.Event | None = None
     (see the module docstring). Never raises a :class:`PacketError`.
     """
     from qbot_runtime.comm.mavlink_codec import ConflictingSender, OwnIdPacket, StalePacket, signing_time
+    from qbot_runtime.comm.station_messages import RobotInfo
 
     t0 = time.monotonic()
     deadline = t0 + max(0.0, float(seconds))
@@ -87,6 +89,7 @@ def listen(radio, codec, seconds: float, *, until: threading.Event | None = None
     dropped: dict[str, int] = {}
     while True:
         for payload, meta in radio.poll():
+            msg = None
             try:
                 msg = codec.decode(payload, meta.source)
                 rid, ok, stale = msg.sender, True, False
@@ -101,6 +104,8 @@ def listen(radio, codec, seconds: float, *, until: threading.Event | None = None
                 h = heard[(rid, meta.source)] = HeardSender(rid, meta.source)
             h.frames += 1
             h.accepted += ok
+            if isinstance(msg, RobotInfo):
+                h.version = msg.version
             h.stale += stale
             sent = signing_time(payload)
             if sent is not None:
@@ -129,6 +134,13 @@ def _problems(senders: list[HeardSender], codec) -> list[str]:
         elif len(hs) > 1:
             problems.append(f"robot {rid} is heard from {len(hs)} sources: {where}; two robots are "
                             f"configured with id {rid}")
+    from qbot_runtime.runtime.robot_runtime import software_version
+
+    mine = software_version()
+    for h in senders:  # QBOT_INFO carries a robot's version (8 characters on the air)
+        if h.version is not None and h.version != mine[:8]:
+            problems.append(f"robot {h.robot_id} ({h.source or '?'}) runs qbot-runtime {h.version}, this robot "
+                            f"{mine}: install the same version on every robot and the station")
     max_age = codec.max_age / 1e5 if codec.max_age is not None else None
     for h in senders:
         if h.stale and max_age is not None:
@@ -325,8 +337,9 @@ def _listen_lines(doc: dict) -> list[str]:
             off = h.get("clock_offset_ms")
             clock = f", clock {off[0]:+.1f}..{off[1]:+.1f} ms" if off else ""
             who = f"the station ({h['robot_id']})" if h["robot_id"] == doc.get("station_id") else f"robot {h['robot_id']}"
+            version = f", qbot-runtime {h['version']}" if h.get("version") else ""
             lines.append(f"  {who} from {h['source'] or '?'}: {h['frames']} frames, "
-                         f"{h['accepted']} accepted{clock}")
+                         f"{h['accepted']} accepted{clock}{version}")
     dropped = doc.get("dropped") or {}
     if dropped:
         lines.append("dropped: " + ", ".join(f"{k} {v}" for k, v in sorted(dropped.items())))
