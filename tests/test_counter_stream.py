@@ -49,7 +49,7 @@ def test_compiled_draws_are_the_reference_bit_for_bit():
 
 
 def test_the_draws_are_uniform_and_the_gaussians_gaussian():
-    scipy_stats = pytest.importorskip("scipy.stats")
+    from scipy import stats as scipy_stats  # scipy comes with filterpy, a dependency
     key = new_key(np.random.default_rng(3))
     u = counter_doubles_numpy(key, 0, 200_000)
     assert scipy_stats.kstest(u, "uniform").pvalue > 1e-3

@@ -247,16 +247,17 @@ def counter_normals(key, start, out):
     out[2p] = r cos 2 pi u2, out[2p + 1] = r sin 2 pi u2. Uses 2 ceil(len / 2) draws."""
     n = out.shape[0]
     for p in range(n // 2):
-        i = start + numba.uint64(2 * p)
-        r = math.sqrt(-2.0 * vlog(1.0 - counter_double(key, i)))
-        c, s = cos_sin_turn(counter_double(key, i + _U1))
-        out[2 * p] = r * c
-        out[2 * p + 1] = r * s
+        out[2 * p], out[2 * p + 1] = _box_muller(key, start + numba.uint64(2 * p))
     if n % 2:
-        i = start + numba.uint64(n - 1)
-        r = math.sqrt(-2.0 * vlog(1.0 - counter_double(key, i)))
-        c, s = cos_sin_turn(counter_double(key, i + _U1))
-        out[n - 1] = r * c
+        out[n - 1] = _box_muller(key, start + numba.uint64(n - 1))[0]
+
+
+@numba.njit(inline="always")
+def _box_muller(key, i):
+    """The pair of gaussians of draws i (u1) and i + 1 (u2) of the counter stream."""
+    r = math.sqrt(-2.0 * vlog(1.0 - counter_double(key, i)))
+    c, s = cos_sin_turn(counter_double(key, i + _U1))
+    return r * c, r * s
 
 
 def _pcg64_state_address(rng: np.random.Generator) -> int:

@@ -444,21 +444,7 @@ def _child_env() -> dict:
 
 
 def _run_isolated(spec: dict, timeout: float) -> dict:
-    cmd = [sys.executable, "-m", "qbot_runtime.tools.bench", "--worker"]
-    try:
-        proc = subprocess.run(cmd, input=json.dumps(spec), capture_output=True, text=True,
-                              timeout=timeout, env=_child_env())
-    except subprocess.TimeoutExpired:
-        raise BenchError(f"benchmark {spec['kind']} did not finish within {timeout:g} s") from None
-    except OSError as exc:
-        raise BenchError(f"cannot start a benchmark process ({exc.strerror})") from None
-    if proc.returncode != 0:
-        tail = (proc.stderr.strip().splitlines() or ["no output"])[-1]
-        raise BenchError(f"benchmark {spec['kind']} failed (exit {proc.returncode}): {tail}")
-    try:
-        return json.loads(proc.stdout.strip().splitlines()[-1])
-    except (IndexError, ValueError):
-        raise BenchError(f"benchmark {spec['kind']} printed no result") from None
+    return _run_concurrently(spec, 1, timeout)[0]
 
 
 def _run_concurrently(spec: dict, count: int, timeout: float) -> list[dict]:
@@ -512,9 +498,8 @@ def predict_sweep_s(doc: dict, runs: int, duration: float, workers: int) -> floa
     sw = doc.get("sweep")
     if not sw or runs < 1 or workers < 1 or not sw["sim_s_per_wall_s"] > 0:
         return None
-    busy = min(workers, sw["processes"])
     each = sw["sim_s_per_wall_s"] / sw["processes"]  # one process's rate with every core busy
-    if busy < sw["processes"]:
+    if workers < sw["processes"]:
         each = max(each, sw.get("rtf_alone", each))  # cores to spare: at most as fast as alone
     per_run = sw.get("build_s", 0.0) + duration / each
     # more workers than cores share them: the cores' total rate, spread over the workers

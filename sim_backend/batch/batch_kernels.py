@@ -347,34 +347,24 @@ def view_matrix(i, linked, view_adj, informed, order, out):
     positions; the degrees are sums of ones, so the entries are the same floats.
     """
     n = linked.shape[0]
-    k = 1
+    lk = np.empty(n, np.int64)  # the linked robots, by id
+    v = 0
     for jj in range(n):
-        j = order[jj]
-        if linked[i, j]:
-            out[0, k] = -1.0
-            out[k, 0] = -1.0
-            k += 1
-    out[0, 0] = float(k - 1) + (1.0 if informed[i] else 0.0)
-    r = 1
-    for jj in range(n):
-        j = order[jj]
-        if not linked[i, j]:
-            continue
+        if linked[i, order[jj]]:
+            lk[v] = order[jj]
+            v += 1
+    k = v + 1
+    out[0, 0] = float(v) + (1.0 if informed[i] else 0.0)
+    for r in range(1, k):
+        out[0, r] = -1.0
+        out[r, 0] = -1.0
         deg = 1.0
-        c = 1
-        for kk in range(n):
-            q = order[kk]
-            if not linked[i, q]:
-                continue
-            if q != j:
-                if view_adj[i, j, q]:
-                    out[r, c] = -1.0
-                    deg += 1.0
-                else:
-                    out[r, c] = 0.0
-            c += 1
-        out[r, r] = deg + (1.0 if informed[j] else 0.0)
-        r += 1
+        for c in range(1, k):
+            if c != r:
+                a = view_adj[i, lk[r - 1], lk[c - 1]]
+                out[r, c] = -1.0 if a else 0.0
+                deg += 1.0 if a else 0.0
+        out[r, r] = deg + (1.0 if informed[lk[r - 1]] else 0.0)
     return k
 
 

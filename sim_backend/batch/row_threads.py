@@ -335,6 +335,11 @@ class RowThreads:
             h.start()
         self._finalizer = weakref.finalize(self, _shutdown, self.ctrl, self._go, helpers, self._pid)
 
+    @property
+    def helpers(self) -> int:
+        """Helper threads beside the caller (threads - 1)."""
+        return len(self._go)
+
     def run(self) -> None:
         """One tick: post it, work on its rows, return when all are done."""
         if self._errors:  # pragma: no cover - the kernels do not raise
@@ -384,7 +389,7 @@ class ThreadChoice:
             raise ValueError("window >= 3, rounds >= 1 and every >= 1")
         self.rows = rows
         self.window, self.rounds, self.every = window, rounds, every
-        self.active = len(rows._go) > 0  #: False: one thread only, nothing to choose
+        self.active = rows.helpers > 0  #: False: one thread only, nothing to choose
         self.speedup = float("nan")  #: mean tick alone / mean tick with the helpers, last probe
         self.probes = 0  #: probes finished
         self._times: dict[bool, list[int]] = {False: [], True: []}
@@ -438,7 +443,6 @@ class ThreadChoice:
         self.rows.solo = not (shared < alone)
         self._probing = False
         self.probes += 1
-        self._times = {False: [], True: []}
         self._left = self.every
 
     def describe(self) -> str:
