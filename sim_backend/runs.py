@@ -8,7 +8,7 @@ The in-process simulators do not know each other: this module picks between the 
 
 from __future__ import annotations
 
-from qbot_runtime.config.scenario import Scenario
+from qbot_runtime.config.scenario import RADIO_ID_MAX, Scenario
 from qbot_runtime.errors import ConfigError
 
 from sim_backend.batch.batch_world import run_batch, supports
@@ -32,4 +32,8 @@ def run_once(scenario: Scenario, seed: int, progress=None, log_dir=None) -> RunR
                               key="sim.backend")
         if ok and log_dir is None:
             return run_batch(scenario, seed, progress)  # its helper threads stop at the end
+        if max(r.id for r in scenario.robots) > RADIO_ID_MAX:  # World would refuse it
+            why = why if not ok else "trial logs are written by the per-robot simulator only"
+            raise ConfigError(f"robot ids over {RADIO_ID_MAX} run in the batch simulator only, and it cannot "
+                              f"run this: {why}", key="robots")
     return World(scenario, seed, log_dir).run(progress)

@@ -252,3 +252,39 @@ def test_view_matrix_is_the_leader_matrix_robotcore_builds():
         b = [float(informed[i])] + [float(informed[j]) for j in lk]
         assert k == len(lk) + 1
         assert out[:k, :k].tobytes() == leader_matrix(a, b).tobytes()
+
+
+def _relabelled(sc, first_id, step):
+    """``sc`` with robot k's id first_id + step k (the same order), the informed list mapped."""
+    new = {r.id: first_id + step * k for k, r in enumerate(sc.robots)}
+    robots = [dataclasses.replace(r, id=new[r.id]) for r in sc.robots]
+    leader = dataclasses.replace(sc.leader, informed=[new[i] for i in sc.leader.informed])
+    return dataclasses.replace(sc, robots=robots, leader=leader)
+
+
+def test_ids_over_the_radios_run_in_the_batch_world_as_the_same_team():
+    """Ids above 254 (no MAVLink system id) label robots only: the batch world gives a team so
+    labelled exactly the run of the same team with ids 1..n, and World, which puts the team on
+    the MAVLink wire, refuses it naming the robot's key."""
+    small = grid_team(short_case1("particle_filter.particles=200", "sim.duration=0.15"), 12, spacing=1.5)
+    big = _relabelled(small, 300, 7)  # 300, 307, ... 377
+    assert [r.id for r in big.robots][-1] == 377
+    a, b = run_once(small, 5), run_once(big, 5)
+    assert a.events == b.events and sum(b.events) > 0
+    assert a.le == b.le and a.fre == b.fre
+    np.testing.assert_array_equal(a.fused, b.fused)
+    with pytest.raises(ConfigError, match=r"robots\.0\.id: robot id 300 is over 254"):
+        World(big, 5)
+    with pytest.raises(ConfigError, match="batch simulator only"):
+        run_once(big, 5, log_dir="unused")  # trial logs come from World
+
+
+def test_a_team_of_three_hundred_robots_runs_in_the_batch_world():
+    from qbot_runtime.tools.bench import bench_scenario
+
+    sc = bench_scenario(300, 50, duration=0.01)
+    assert len(sc.robots) == 300 and sc.robots[-1].id == 300
+    w = BatchWorld(sc, 1, threads=1)
+    r = w.run()
+    assert len(r.events) == 300 and min(r.events) >= 1  # every robot's first packet goes out
+    assert w.radio_received.min() > 0  # and every one hears its grid neighbours

@@ -98,3 +98,38 @@ def test_overrides_that_change_the_numbers_rename_the_scenario_and_drop_the_pape
     assert other.paper_table == [] and other.paper_table_name == ""
     mine = load_scenario(path, ["trigger.rule=literal", "paper_table_name=mine"])
     assert mine.paper_table_name == "mine"  # a table given with the overrides is the user's: kept
+
+
+def test_ids_over_254_are_a_simulated_teams_and_go_on_no_air(tmp_path):
+    """A scenario takes ids up to 65535 (the batch simulator's large teams); a robot file or a
+    station file of it is refused, naming the robot's key: on the air an id is a one-byte
+    MAVLink system id."""
+    from qbot_runtime.config.robot_file import load_robot_config
+    from qbot_runtime.config.station_file import load_station_config
+
+    two = BASE + "  - {id: 300, position: [3.0, 3.0]}\n"
+    sc = load_scenario(_write(tmp_path, two))
+    assert [r.id for r in sc.robots] == [1, 300]
+    for bad_id in (0, 65536):
+        with pytest.raises(ConfigError, match=r"robots\.1\.id: must be in 1\.\.254 \(1\.\.65535 in the batch"):
+            load_scenario(_write(tmp_path, BASE + f"  - {{id: {bad_id}, position: [3.0, 3.0]}}\n"))
+    (tmp_path / "scenario.yaml").write_text(two)
+    robot = tmp_path / "robot1.yaml"
+    robot.write_text("robot_id: 1\nscenario: scenario.yaml\ndevices: {radio: 'udp://127.0.0.1:1', "
+                     "mocap: 'natnet://127.0.0.1', sensor: 'serial-sensor:///dev/null', base: 'kobuki:///dev/null'}\n")
+    with pytest.raises(ConfigError, match=r"robot1.yaml: robots\.1\.id: robot id 300 is over 254: a robot file"):
+        load_robot_config(robot)
+    station = tmp_path / "station.yaml"
+    station.write_text("scenario: scenario.yaml\nradio: 'udp://127.0.0.1:1'\nkey_file: s.key\nallow_unsigned: true\n")
+    with pytest.raises(ConfigError, match=r"station.yaml: robots\.1\.id: robot id 300 is over 254: the station"):
+        load_station_config(station)
+    # the same files with the robot renumbered load
+    (tmp_path / "scenario.yaml").write_text(two.replace("id: 300", "id: 254"))
+    assert load_robot_config(robot).scenario.robots[1].id == 254
+    assert load_station_config(station).scenario.robots[1].id == 254
+
+
+def test_a_team_over_the_simulators_limit_is_refused(tmp_path):
+    rows = "".join(f"  - {{id: {k}, position: [{1 + (k % 25)}.0, {1 + (k // 25) * 0.02}]}}\n" for k in range(2, 1002))
+    with pytest.raises(ConfigError, match=r"robots: a team of 1001 robots: at most 1000"):
+        load_scenario(_write(tmp_path, BASE + rows))

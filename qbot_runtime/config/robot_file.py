@@ -30,7 +30,7 @@ from pathlib import Path
 
 import yaml
 
-from qbot_runtime.config.scenario import Scenario, load_scenario, read_mapping
+from qbot_runtime.config.scenario import Scenario, check_on_air, load_scenario, read_mapping
 from qbot_runtime.errors import ConfigError
 from qbot_runtime.config.schema import build, key
 
@@ -104,6 +104,7 @@ def load_robot_config(path: str | Path) -> RobotConfig:
     if rf.robot_id not in [r.id for r in sc.robots]:
         raise ConfigError(f"robot {rf.robot_id} is not in the scenario's team {[r.id for r in sc.robots]}",
                           source=source, key="robot_id")
+    check_on_air(sc, "a robot file", source)
     if rf.station is not None and rf.station.system_id in [r.id for r in sc.robots]:
         raise ConfigError(f"the station's system id {rf.station.system_id} is a robot's id", source=source,
                           key="station.system_id")

@@ -49,6 +49,13 @@ Vec2 = tuple[float, float]
 MIN_DT, MAX_DT = 1e-5, 0.1  #: s; the loop period a robot and the simulator accept
 MAX_STEPS = 1e9  #: steps of one run (duration / dt)
 MAX_PARTICLES = 100_000_000  #: N; memory decides below that (qbot_runtime.config.limits)
+#: a robot's id on the radio is its MAVLink system id: one byte, 0 (broadcast) and 255 (ground
+#: stations) taken, so a team on the air has ids 1..254 (:func:`check_on_air`)
+RADIO_ID_MAX = 254
+#: ids and team size the in-process batch simulator takes, for studies of teams larger than a
+#: radio addresses (its per-robot view keys grow as n^3 / 8 bytes in all: 125 MB at 1 000)
+SIM_ID_MAX = 65535
+SIM_TEAM_MAX = 1000
 
 
 def seconds(hi: float, lo: float | None = None):
@@ -148,7 +155,8 @@ class RobotModelSection:
 
 @dataclass(frozen=True)
 class RobotSection:
-    id: int = key(doc="robot id (MAVLink system id on the radio), 1..254", check=(lambda v: 1 <= v <= 254, "must be in 1..254"))
+    id: int = key(doc="robot id: its MAVLink system id on the radio, 1..254 (the batch simulator takes up to 65535)",
+                  check=(lambda v: 1 <= v <= SIM_ID_MAX, f"must be in 1..{RADIO_ID_MAX} (1..{SIM_ID_MAX} in the batch simulator)"))
     position: Vec2 = key(doc="initial hand position x_i(0), m (the paper gives none)")
     velocity: Vec2 = key((0.1, 0.1), "initial hand velocity v_i(0), m/s (section 4.2: 0.1, 0.1)")
     offset: Vec2 = key((0.0, 0.0), "formation offset d_i of (35), m")
@@ -287,6 +295,8 @@ class Scenario:
     def validate(self):
         if not self.robots:
             return "robots", "must list at least one robot"
+        if len(self.robots) > SIM_TEAM_MAX:
+            return "robots", f"a team of {len(self.robots)} robots: at most {SIM_TEAM_MAX}"
         ids = [r.id for r in self.robots]
         if len(set(ids)) != len(ids):
             return "robots", f"robot ids must be unique, got {ids}"
@@ -405,6 +415,19 @@ def _relabel(sc: Scenario, as_written: Scenario, overrides) -> Scenario:
                                paper_table_name=sc.paper_table_name if keep_table else "")
 
 
+def check_on_air(scenario: Scenario, what: str, source: str | None = None) -> None:
+    """Raise ConfigError unless every robot of ``scenario`` has an id a radio can carry (1..254).
+
+    ``what`` names what puts the team on the air (a robot file, the station, the per-robot
+    simulator, whose robots talk MAVLink to each other), for the message.
+    """
+    for i, r in enumerate(scenario.robots):
+        if r.id > RADIO_ID_MAX:
+            raise ConfigError(f"robot id {r.id} is over {RADIO_ID_MAX}: {what} puts the team on the air, where a "
+                              f"robot's id is its one-byte MAVLink system id (only sim.backend batch runs larger ids)",
+                              source=source, key=f"robots.{i}.id")
+
+
 def grid_team(scenario: Scenario, n: int, spacing: float = 1.0, cols: int | None = None) -> Scenario:
     """``scenario`` with its team replaced by ``n`` robots on a grid, in formation.
 
@@ -415,8 +438,8 @@ def grid_team(scenario: Scenario, n: int, spacing: float = 1.0, cols: int | None
     """
     import dataclasses
 
-    if not 1 <= n <= 254:
-        raise ConfigError(f"a team of {n} robots: ids must fit in 1..254", key="robots")
+    if not 1 <= n <= SIM_TEAM_MAX:
+        raise ConfigError(f"a team of {n} robots: from 1 to {SIM_TEAM_MAX}", key="robots")
     first = scenario.robots[0]
     cols = cols or math.ceil(math.sqrt(n))
     robots = []

@@ -24,7 +24,7 @@ from pathlib import Path
 
 import yaml
 
-from qbot_runtime.config.scenario import Scenario, load_scenario, read_mapping
+from qbot_runtime.config.scenario import Scenario, check_on_air, load_scenario, read_mapping
 from qbot_runtime.config.schema import build, key, to_data
 from qbot_runtime.errors import ConfigError
 
@@ -78,6 +78,7 @@ def load_station_config(path: str | Path) -> StationConfig:
     if not scenario_path.is_absolute():
         scenario_path = path.parent / scenario_path
     sc = load_scenario(scenario_path, sf.overrides)
+    check_on_air(sc, "the station", source)
     if sf.system_id in [r.id for r in sc.robots]:
         raise ConfigError(f"the station's system id {sf.system_id} is a robot's id", source=source, key="system_id")
     if sf.team_key_file is None and not sf.allow_unsigned:

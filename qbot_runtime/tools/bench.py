@@ -26,7 +26,7 @@ What is measured
               on one thread (``batch_world_1core``: the "one core" of the targets) and on
               every core (``batch_world``, which keeps its helper threads only while they make
               the ticks faster: ``thread_note`` says what it chose), and on one thread for
-              150 and 250 robots (``scale``: is the cost still linear?). Construction is timed
+              150, 250 and 300 robots (``scale``: is the cost still linear?). Construction is timed
               apart (``build_s``) and a short run of the same team warms every cache first.
 
 Every timing is taken after a warm-up (numba's compiled kernels loaded, caches filled);
@@ -131,7 +131,7 @@ class BenchPlan:
                                 SilCase(30, 1000, 1.0), SilCase(100, 1000, 1.0))
     #: larger teams for the batch world on one thread only (World would take hours): is the
     #: cost per tick still linear in robots x particles?
-    scale: tuple[SilCase, ...] = (SilCase(150, 1000, 0.5), SilCase(250, 1000, 0.5))
+    scale: tuple[SilCase, ...] = (SilCase(150, 1000, 0.5), SilCase(250, 1000, 0.5), SilCase(300, 1000, 0.5))
     #: case 1 in every core's process at once, one thread each (as a sweep runs it), for the
     #: case's whole 20 s (the rate changes over a run): the throughput a sweep's prediction
     #: uses; 0 s: not measured
@@ -153,7 +153,7 @@ class BenchPlan:
         return cls(pf_calls=400, step_calls=400, baseline_calls=200, warmup_calls=30, min_calls=60,
                    sil=(SilCase(3, 10000, 0.2), SilCase(10, 1000, 0.1),
                         SilCase(30, 1000, 0.04), SilCase(100, 1000, 0.01)),
-                   scale=(SilCase(250, 1000, 0.01),), sweep_duration=0.2, sil_warmup_steps=3)
+                   scale=(SilCase(300, 1000, 0.01),), sweep_duration=0.2, sil_warmup_steps=3)
 
     def calls_for(self, n: int) -> int:
         return max(self.min_calls, min(self.pf_calls, self.pf_calls * 20000 // max(n, 1)))
@@ -191,8 +191,9 @@ def bench_scenario(robots: int, particles: int, duration: float = 1.0, dt: float
     offset its place in the grid; the 3-robot team is ``config/paper_case1.yaml``'s. (On a
     1 m grid many pairs sit exactly 5 m apart, on the edge of the radio range, and their
     links flicker from tick to tick, which measures the flicker rather than the simulator.)
-    Teams of more than 170 robots get an arena stretched north to hold the grid; at most
-    254 robots (a robot's id is its MAVLink system id, 1..254).
+    Teams of more than 170 robots get an arena stretched north to hold the grid. Over 254
+    robots the ids are over the radio's (a MAVLink system id is one byte): only the batch
+    world runs such a team.
     """
     from qbot_runtime.config.scenario import Scenario, grid_team
     from qbot_runtime.config.schema import build

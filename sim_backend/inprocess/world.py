@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from qbot_runtime.config.scenario import Scenario
+from qbot_runtime.config.scenario import Scenario, check_on_air
 from qbot_runtime.algorithm.event_trigger import communication_frequency
 from qbot_runtime.runtime.failsafe import Mode
 from qbot_runtime.comm.mavlink_codec import MavlinkCodec
@@ -38,6 +38,7 @@ class World:
     """The simulated team of a scenario, ready to be stepped."""
 
     def __init__(self, scenario: Scenario, seed: int, log_dir=None):
+        check_on_air(scenario, "the per-robot simulator (World)")
         self.sc = scenario
         self.seed = seed
         self.clock = SimClock(0.0)
