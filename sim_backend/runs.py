@@ -8,7 +8,7 @@ The in-process simulators do not know each other: this module picks between the 
 
 from __future__ import annotations
 
-from qbot_runtime.config.scenario import RADIO_ID_MAX, Scenario
+from qbot_runtime.config.scenario import RADIO_ID_MAX, Scenario, check_on_air
 from qbot_runtime.errors import ConfigError
 
 from sim_backend.batch.batch_world import run_batch, supports
@@ -16,24 +16,41 @@ from sim_backend.inprocess.world import World
 from sim_backend.results import RunResult
 
 
+def check_runnable(scenario: Scenario, log_dir=None) -> None:
+    """Raise ConfigError (naming the key) unless a simulator can run ``scenario`` as asked:
+    what :func:`run_once` would refuse, found before any run starts (``qbot sim``, ``qbot sweep``)."""
+    _choose(scenario, log_dir)
+
+
+def _choose(scenario: Scenario, log_dir) -> str:
+    """'batch' or 'world': the simulator of ``scenario`` (see :func:`run_once`)."""
+    backend = scenario.sim.backend
+    if backend == "world":
+        check_on_air(scenario, "sim.backend 'world' (the per-robot simulator)")
+        return "world"
+    ok, why = supports(scenario)
+    if backend == "batch" and not ok:
+        raise ConfigError(f"sim.backend 'batch' cannot run this scenario: {why}", key="sim.backend")
+    big = max(r.id for r in scenario.robots) > RADIO_ID_MAX  # World puts the team on the air
+    if backend == "batch" and log_dir is not None:
+        hint = "" if big else "; use 'world' or 'auto' with --log"
+        raise ConfigError(f"sim.backend 'batch' writes no trial logs{hint}", key="sim.backend")
+    if ok and log_dir is None:
+        return "batch"
+    if big:
+        reason = why if not ok else "trial logs are written by the per-robot simulator only"
+        raise ConfigError(f"robot ids over {RADIO_ID_MAX} run in the batch simulator only, and it cannot "
+                          f"run this: {reason}", key="robots")
+    return "world"
+
+
 def run_once(scenario: Scenario, seed: int, progress=None, log_dir=None) -> RunResult:
     """One seeded run of a scenario; with ``log_dir``, one trial log per robot in it.
 
     ``sim.backend`` picks the simulator: the vectorised :class:`~sim_backend.batch.batch_world.BatchWorld`
     (``auto`` when the scenario allows it and no logs are asked for) or :class:`World`.
+    Raises ConfigError as :func:`check_runnable`.
     """
-    backend = scenario.sim.backend
-    if backend != "world":
-        ok, why = supports(scenario)
-        if backend == "batch" and not ok:
-            raise ConfigError(f"sim.backend 'batch' cannot run this scenario: {why}", key="sim.backend")
-        if backend == "batch" and log_dir is not None:
-            raise ConfigError("sim.backend 'batch' writes no trial logs; use 'world' or 'auto' with --log",
-                              key="sim.backend")
-        if ok and log_dir is None:
-            return run_batch(scenario, seed, progress)  # its helper threads stop at the end
-        if max(r.id for r in scenario.robots) > RADIO_ID_MAX:  # World would refuse it
-            why = why if not ok else "trial logs are written by the per-robot simulator only"
-            raise ConfigError(f"robot ids over {RADIO_ID_MAX} run in the batch simulator only, and it cannot "
-                              f"run this: {why}", key="robots")
+    if _choose(scenario, log_dir) == "batch":
+        return run_batch(scenario, seed, progress)  # its helper threads stop at the end
     return World(scenario, seed, log_dir).run(progress)

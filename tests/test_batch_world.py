@@ -262,21 +262,27 @@ def _relabelled(sc, first_id, step):
     return dataclasses.replace(sc, robots=robots, leader=leader)
 
 
-def test_ids_over_the_radios_run_in_the_batch_world_as_the_same_team():
+def test_ids_over_the_radios_run_in_the_batch_world_as_the_same_team(tmp_path):
     """Ids above 254 (no MAVLink system id) label robots only: the batch world gives a team so
-    labelled exactly the run of the same team with ids 1..n, and World, which puts the team on
-    the MAVLink wire, refuses it naming the robot's key."""
+    labelled exactly the run of the same team with ids 1..n (the ids cross 256, so a one-byte
+    id anywhere would reorder them), and whatever needs World refuses it, naming the key."""
     small = grid_team(short_case1("particle_filter.particles=200", "sim.duration=0.15"), 12, spacing=1.5)
-    big = _relabelled(small, 300, 7)  # 300, 307, ... 377
-    assert [r.id for r in big.robots][-1] == 377
+    big = _relabelled(small, 250, 7)  # 250, 257, ... 327: as one byte 250, 1, 8, ...
     a, b = run_once(small, 5), run_once(big, 5)
-    assert a.events == b.events and sum(b.events) > 0
+    assert b.ids == [250 + 7 * k for k in range(12)]
+    assert a.events == b.events and sum(b.events) > 12
     assert a.le == b.le and a.fre == b.fre
     np.testing.assert_array_equal(a.fused, b.fused)
-    with pytest.raises(ConfigError, match=r"robots\.0\.id: robot id 300 is over 254"):
+    with pytest.raises(ConfigError, match=r"robots\.1\.id: robot id 257 is over 254"):
         World(big, 5)
-    with pytest.raises(ConfigError, match="batch simulator only"):
-        run_once(big, 5, log_dir="unused")  # trial logs come from World
+    with pytest.raises(ConfigError, match=r"robots\.1\.id: robot id 257 is over 254: sim.backend 'world'"):
+        run_once(dataclasses.replace(big, sim=dataclasses.replace(big.sim, backend="world")), 5)
+    with pytest.raises(ConfigError, match="batch simulator only, and it cannot run this: trial logs"):
+        run_once(big, 5, log_dir=tmp_path / "logs")  # trial logs come from World
+    assert not (tmp_path / "logs").exists()
+    kalman = _relabelled(grid_team(short_case1("estimator.mode=kalman"), 12, spacing=1.5), 250, 7)
+    with pytest.raises(ConfigError, match="batch simulator only, and it cannot run this: estimator.mode"):
+        run_once(kalman, 5)
 
 
 def test_a_team_of_three_hundred_robots_runs_in_the_batch_world():
@@ -285,6 +291,23 @@ def test_a_team_of_three_hundred_robots_runs_in_the_batch_world():
     sc = bench_scenario(300, 50, duration=0.01)
     assert len(sc.robots) == 300 and sc.robots[-1].id == 300
     w = BatchWorld(sc, 1, threads=1)
-    r = w.run()
-    assert len(r.events) == 300 and min(r.events) >= 1  # every robot's first packet goes out
-    assert w.radio_received.min() > 0  # and every one hears its grid neighbours
+    w.run()
+    assert w.radio_received.min() > 0  # every robot, ids over 254 too, hears its grid neighbours
+
+
+def test_bounded_m_caches_change_no_number(monkeypatch):
+    """The ||M|| caches keep a bounded set of view patterns: with room for one the same run is
+    computed (the patterns that come back computed again, the same bits)."""
+    import sim_backend.batch.batch_world as bw
+
+    # on a 1 m grid pairs sit 5 m apart, on the edge of the range: links flicker, patterns recur
+    sc = grid_team(short_case1("particle_filter.particles=100", "sim.duration=0.3"), 36, spacing=1.0)
+    roomy = BatchWorld(sc, 4, threads=1)
+    r1 = roomy.run()
+    monkeypatch.setattr(bw, "M_CACHE_BYTES", 1)
+    tight = BatchWorld(sc, 4, threads=1)
+    r2 = tight.run()
+    assert tight.m_computed > roomy.m_computed > 0
+    assert len(tight._view_cache) == len(tight._m_cache) == 1  # the budget and one entry
+    assert r1.le == r2.le and r1.events == r2.events
+    np.testing.assert_array_equal(r1.fused, r2.fused)

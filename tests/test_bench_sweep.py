@@ -21,7 +21,7 @@ from qbot_runtime.tools.bench import (BenchPlan, SilCase, format_bench, format_s
                                 run_benchmarks)
 from qbot_runtime.errors import ConfigError
 from qbot_runtime.tools.sweep import (RESULTS_FILE, format_sweep, load_results, parse_grid, rows_to_data,
-                                run_sweep, split_values)
+                                plan_sweep, run_sweep, split_values)
 
 ROOT = Path(__file__).resolve().parents[1]
 CASE1 = ROOT / "config" / "paper_case1.yaml"
@@ -326,3 +326,19 @@ def test_results_reader_drops_garbage_and_keeps_complete_records(tmp_path_factor
     for key, rec in expect.items():
         assert got[key] == rec
     assert all(isinstance(k[0], str) and isinstance(k[1], int) for k in got)
+
+
+def test_a_sweep_refuses_a_combination_no_simulator_runs_before_any_run():
+    """Ids over 254 run in the batch world only; a grid value it does not model (a Kalman
+    estimator) is found when the sweep is planned, with the combination named, not in a worker."""
+    plan_sweep(CASE1, {"estimator.mode": ["direct"]}, 1, overrides=["robots.0.id=300"])  # this one runs
+    with pytest.raises(ConfigError, match=r"paper_case1.yaml \[estimator.mode=kalman\]: robots: robot ids over 254"):
+        plan_sweep(CASE1, {"estimator.mode": ["direct", "kalman"]}, 1, overrides=["robots.0.id=300"])
+
+
+def test_the_sizes_of_sil_cases_are_checked_against_the_simulators():
+    with pytest.raises(ConfigError, match=r"sil: SIL case of 300 robots: at most 254 \(World puts"):
+        plan_from_options(sizes=["sil=300x100x0.01"])
+    assert plan_from_options(sizes=["sil=300x100x0.01", "backends=batch_world"]).sil[0].robots == 300
+    with pytest.raises(ConfigError, match=r"scale: SIL case of 1001 robots: at most 1000"):
+        plan_from_options(sizes=["scale=1001x100x0.01"])

@@ -4,6 +4,7 @@ import json
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from qbot_runtime.tools.cli import main
@@ -141,3 +142,34 @@ def test_a_closed_pipe_ends_quietly():
 def test_preflight_on_a_scenario_file_says_so(capsys):
     assert main(["preflight", CASE1]) == 2
     assert "this is a scenario, not a robot file" in capsys.readouterr().err
+
+
+def test_sim_refuses_what_no_simulator_runs_before_a_run(tmp_path, capsys):
+    """Robot ids over 254 run in the batch world only, which writes no trial logs: qbot sim says so
+    at once and writes nothing."""
+    logs = tmp_path / "logs"
+    assert main(["sim", CASE1, "--set", "robots.0.id=300", "--log", str(logs), *SHORT]) == 2
+    err = capsys.readouterr().err
+    assert "robots: robot ids over 254 run in the batch simulator only" in err and "Traceback" not in err
+    assert not logs.exists()
+    assert main(["sim", CASE1, "--set", "robots.0.id=300", *SHORT]) == 0  # without logs it runs
+
+
+def test_plots_of_a_large_team_draw_it_as_one_line_and_pool_the_legends(tmp_path):
+    """Over LEGEND_MAX robots the figures keep no per-robot legend; the paths of the whole team
+    are one line with a gap (NaN) between robots."""
+    import matplotlib.image
+
+    from qbot_runtime.config.scenario import grid_team, load_scenario
+    from qbot_runtime.tools import plots
+    from sim_backend.runs import run_once
+
+    hand = np.arange(2 * 3 * 2, dtype=float).reshape(2, 3, 2)
+    x, y = plots._paths_with_gaps(hand)
+    assert list(x[:3]) == [0.0, 2.0, 4.0] and np.isnan(x[3]) and list(y[4:7]) == [7.0, 9.0, 11.0]
+    sc = grid_team(load_scenario(CONFIG / "paper_case1.yaml", ["particle_filter.particles=100", "sim.duration=0.2"]),
+                   plots.LEGEND_MAX + 8, spacing=1.5)
+    runs = [run_once(sc, s) for s in (1, 2)]
+    written = plots.plot_runs(sc, runs, tmp_path) + plots.plot_distributions(sc, runs, tmp_path)
+    for png in written:
+        assert matplotlib.image.imread(png).shape[0] > 300  # drawn, not an empty canvas

@@ -49,3 +49,12 @@ def test_the_before_after_figure_traces_the_same_run(tmp_path):
     np.testing.assert_allclose(tr["fused"][-1], res.le, rtol=0, atol=1e-12)  # the same run as qbot sim's
     png = collapse_figure(tmp_path / "f.png", overrides=("particle_filter.particles=300", "sim.duration=0.3"))
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_the_figure_tool_gives_one_line_for_a_bad_key(tmp_path, capsys):
+    from qbot_runtime.tools.figures import main
+
+    assert main(["collapse", str(tmp_path / "f.png"), "--set", "particle_filter.partikles=3"]) == 2
+    err = capsys.readouterr().err
+    assert "unknown key 'partikles'" in err and "Traceback" not in err and err.count("\n") == 1
+    assert not (tmp_path / "f.png").exists()

@@ -133,3 +133,5 @@ def test_a_team_over_the_simulators_limit_is_refused(tmp_path):
     rows = "".join(f"  - {{id: {k}, position: [{1 + (k % 25)}.0, {1 + (k // 25) * 0.02}]}}\n" for k in range(2, 1002))
     with pytest.raises(ConfigError, match=r"robots: a team of 1001 robots: at most 1000"):
         load_scenario(_write(tmp_path, BASE + rows))
+    last = rows.rindex("  - {id: 1001")
+    assert len(load_scenario(_write(tmp_path, BASE + rows[:last])).robots) == 1000  # the limit itself loads

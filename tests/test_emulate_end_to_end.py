@@ -214,3 +214,16 @@ def test_qbot_emulate_prints_ready_and_stops_on_sigint(tmp_path):
     finally:
         if proc.poll() is None:
             proc.kill()
+
+
+def test_emulate_refuses_a_team_the_radio_cannot_address(tmp_path):
+    """Robot ids over 254 (a batch-simulator study) have no XBee/MAVLink address: qbot emulate
+    says so before it starts any emulator or writes a robot file."""
+    from qbot_runtime.errors import ConfigError
+    from sim_backend.emulators.emulate import Emulation
+
+    from .conftest import CONFIG
+
+    with pytest.raises(ConfigError, match=r"robots\.0\.id: robot id 300 is over 254: qbot emulate"):
+        Emulation(CONFIG / "paper_case1.yaml", tmp_path / "out", overrides=["robots.0.id=300"])
+    assert not (tmp_path / "out").exists()

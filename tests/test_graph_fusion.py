@@ -144,3 +144,19 @@ def test_the_gate_leaves_out_a_collapsed_cloud_the_others_contradict():
     a, _, _ = fuse_by_spread((15.0, 14.9), 0.25, agree, True, 0.05, gate=3.0)
     b, _, _ = fuse_by_spread((15.0, 14.9), 0.25, agree, True, 0.05, gate=0.0)
     assert a.tolist() == b.tolist()
+
+
+def test_recent_cache_keeps_what_is_used_within_its_budget():
+    from qbot_runtime.algorithm.graph import RecentCache
+
+    cache = RecentCache(budget=10 * (8 + RecentCache.ENTRY_BYTES))  # ten keys of 8 bytes
+    cache.put(b"hot-0000", 1.0)
+    for k in range(1000):
+        cache.put(k.to_bytes(8, "little"), float(k))
+        assert cache.get(b"hot-0000") == 1.0  # used at every step: never dropped
+        assert cache.held_bytes() <= 10 * (8 + RecentCache.ENTRY_BYTES) + 8 + RecentCache.ENTRY_BYTES
+    assert cache.get((999).to_bytes(8, "little")) == 999.0  # the latest stay
+    assert cache.get((3).to_bytes(8, "little")) is None  # the oldest went
+    assert 2 <= len(cache) <= 11
+    with pytest.raises(ValueError):
+        RecentCache(0)

@@ -78,3 +78,48 @@ def start_components(scenario) -> list[list[int]]:
     ids = [r.id for r in scenario.robots]
     pos = np.array([r.position for r in scenario.robots], float)
     return [[ids[i] for i in comp] for comp in components(adjacency_by_range(pos, scenario.radio.range))]
+
+
+class RecentCache:
+    """A cache of bounded size for values that are pure functions of their ``bytes`` keys
+    (||M|| by the pattern of a view of the graph): a run of a large team meets thousands of new
+    patterns a second, a robot in the field keeps its process for hours.
+
+    Two generations: a key found in the old one moves to the new one; once the new one's keys
+    hold half of ``budget`` bytes (a key counts its length and :data:`ENTRY_BYTES`), the old one
+    is dropped and the new one becomes the old. What was used lately stays; the keys held count
+    at most ``budget`` bytes and one entry. Which keys stay never changes a value, only how
+    often it is computed.
+    """
+
+    ENTRY_BYTES = 100  #: a dict slot, the key's and the value's object headers, roughly
+
+    def __init__(self, budget: int):
+        if budget < 1:
+            raise ValueError(f"budget must be >= 1 byte, got {budget!r}")
+        self._half = max(1, budget // 2)
+        self._new: dict[bytes, object] = {}
+        self._old: dict[bytes, object] = {}
+        self._bytes = 0
+
+    def get(self, key: bytes):
+        """The value of ``key``, or None."""
+        value = self._new.get(key)
+        if value is None:
+            value = self._old.pop(key, None)
+            if value is not None:
+                self.put(key, value)
+        return value
+
+    def put(self, key: bytes, value) -> None:
+        self._new[key] = value
+        self._bytes += len(key) + self.ENTRY_BYTES
+        if self._bytes >= self._half:
+            self._old, self._new, self._bytes = self._new, {}, 0
+
+    def held_bytes(self) -> int:
+        """What the keys held now count, by the rule above."""
+        return sum(len(k) + self.ENTRY_BYTES for d in (self._new, self._old) for k in d)
+
+    def __len__(self) -> int:
+        return len(self._new) + len(self._old)

@@ -35,7 +35,7 @@ from qbot_runtime.config.scenario import Scenario
 from qbot_runtime.algorithm.consensus import consensus_control, formation_errors
 from qbot_runtime.algorithm.fusion import fuse_by_spread, fuse_robot
 from qbot_runtime.algorithm.event_trigger import EventTrigger
-from qbot_runtime.algorithm.graph import leader_matrix, spectral_norm
+from qbot_runtime.algorithm.graph import RecentCache, leader_matrix, spectral_norm
 from qbot_runtime.algorithm.kinematics import force_torque, hand_position, hand_velocity, wheel_torques
 from qbot_runtime.algorithm.leader import VirtualLeader
 from qbot_runtime.comm.neighbour_table import NeighbourEntry, NeighbourTable
@@ -72,6 +72,10 @@ class TickOutput:
     neighbours: int = 0
     clamped: bool = False  #: a torque was clamped or a non-finite value replaced by zero
     non_finite: bool = False  #: the controller produced a non-finite torque (replaced by zero)
+
+
+#: bytes of view patterns a robot's ||M|| cache keeps (graph.RecentCache): a process lives for hours
+M_CACHE_BYTES = 4 << 20
 
 
 class RobotCore:
@@ -119,7 +123,7 @@ class RobotCore:
         self.seq = 0
         self._u_dirty = True
         self._u_senders: tuple = ()  #: the linked robots when u was last computed
-        self._m_cache: dict[bytes, float] = {}
+        self._m_cache = RecentCache(M_CACHE_BYTES)  #: ||M|| by the view's pattern
         self._m_view: tuple | None = None
         self._m_value = 0.0
         self.m_norm = 0.0  #: ||M|| of (17) on the last tick (trigger.m_norm when it is set)
@@ -171,7 +175,8 @@ class RobotCore:
         sig = a.tobytes() + bytes(int(v) for v in b)
         cached = self._m_cache.get(sig)
         if cached is None:
-            cached = self._m_cache[sig] = spectral_norm(leader_matrix(a, b))
+            cached = spectral_norm(leader_matrix(a, b))
+            self._m_cache.put(sig, cached)
         self._m_view, self._m_value = view, cached
         return cached
 

@@ -37,14 +37,33 @@ def _gb(n: float) -> str:
     return f"{n / 1e9:.3g} GB"
 
 
+def team_bytes(sc) -> int:
+    """The batch simulator's arrays of a team of n robots beyond its filters: each robot's view
+    of every pair (n^3 bools, and the view keys, n^3 / 16 bytes), the neighbour tables and the
+    packets in flight (about 110 + D bytes per robot pair, D = radio.latency / sim.dt)."""
+    n = len(sc.robots)
+    delay = max(1, int(round(sc.radio.latency / sc.sim.dt)))
+    return n ** 3 + n ** 3 // 16 + n * n * (110 + delay)
+
+
 def check_memory(sc, filters: int, processes: int = 1, source: str | None = None,
-                 available: int | None = None) -> None:
-    """ConfigError naming ``particle_filter.particles`` when ``filters`` particle filters per
-    process, in ``processes`` processes at once, would not fit in the available memory."""
+                 available: int | None = None, team_arrays: bool = False) -> None:
+    """ConfigError when ``filters`` particle filters per process, in ``processes`` processes
+    at once, would not fit in the available memory (naming ``particle_filter.particles``), or
+    with ``team_arrays`` (a simulator's process: :func:`team_bytes` each) the team would not
+    (naming ``robots``)."""
     n = sc.particle_filter.particles
-    need = BYTES_PER_PARTICLE * n * max(1, filters) * max(1, processes)
+    filters_need = BYTES_PER_PARTICLE * n * max(1, filters) * max(1, processes)
+    team_need = team_bytes(sc) * max(1, processes) if team_arrays else 0
+    need = filters_need + team_need
     have = available_memory() if available is None else available
     if have is not None and need > HEADROOM * have:
-        who = f"{filters} filter(s)" + (f" in each of {processes} processes" if processes > 1 else "")
+        per = f" in each of {processes} processes" if processes > 1 else ""
+        if team_need > filters_need:
+            at_once = f" ({processes} processes at once)" if processes > 1 else ""
+            raise ConfigError(f"a team of {len(sc.robots)} robots needs about {_gb(need)} in the simulator{at_once}; "
+                              f"this machine has {_gb(have)} of memory available", source=source or sc.name,
+                              key="robots")
+        who = f"{filters} filter(s)" + per
         raise ConfigError(f"{n} particles for {who} need about {_gb(need)}; this machine has {_gb(have)} "
                           "of memory available", source=source or sc.name, key="particle_filter.particles")

@@ -53,7 +53,7 @@ MAX_PARTICLES = 100_000_000  #: N; memory decides below that (qbot_runtime.confi
 #: stations) taken, so a team on the air has ids 1..254 (:func:`check_on_air`)
 RADIO_ID_MAX = 254
 #: ids and team size the in-process batch simulator takes, for studies of teams larger than a
-#: radio addresses (its per-robot view keys grow as n^3 / 8 bytes in all: 125 MB at 1 000)
+#: radio addresses (its views of every pair take about n^3 bytes: 1.1 GB at 1 000; limits.team_bytes)
 SIM_ID_MAX = 65535
 SIM_TEAM_MAX = 1000
 
@@ -424,7 +424,8 @@ def check_on_air(scenario: Scenario, what: str, source: str | None = None) -> No
     for i, r in enumerate(scenario.robots):
         if r.id > RADIO_ID_MAX:
             raise ConfigError(f"robot id {r.id} is over {RADIO_ID_MAX}: {what} puts the team on the air, where a "
-                              f"robot's id is its one-byte MAVLink system id (only sim.backend batch runs larger ids)",
+                              f"robot's id is its one-byte MAVLink system id (only the batch simulator, sim.backend auto "
+                              f"or batch, runs larger ids)",
                               source=source, key=f"robots.{i}.id")
 
 

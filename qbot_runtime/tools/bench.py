@@ -180,6 +180,15 @@ class BenchPlan:
         if unknown:
             raise ConfigError(f"unknown backends {sorted(unknown)} (known: world, batch_world)",
                               source="bench", key="backends")
+        from qbot_runtime.config.scenario import RADIO_ID_MAX, SIM_TEAM_MAX
+
+        for name, cases, most in (("sil", self.sil, RADIO_ID_MAX if "world" in self.backends else SIM_TEAM_MAX),
+                                  ("scale", self.scale, SIM_TEAM_MAX)):
+            for c in cases:
+                if c.robots > most:
+                    why = "World puts its robots on the air" if most == RADIO_ID_MAX else "the simulator's team limit"
+                    raise ConfigError(f"SIL case of {c.robots} robots: at most {most} ({why})", source="bench",
+                                      key=name)
 
 
 # -- scenarios -------------------------------------------------------------------------

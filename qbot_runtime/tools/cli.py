@@ -325,12 +325,17 @@ def _log_dir(root: Path | None, seed: int) -> Path | None:
 
 def cmd_sim(args) -> int:
     from qbot_runtime.algorithm.metrics import format_table, summarise
+    from qbot_runtime.registry import resolve
 
     sc = load_scenario(args.config, args.overrides)
     seed0 = sc.sim.seed if args.seed is None else args.seed
     seeds = [seed0 + k for k in range(args.runs)]
     jobs = args.jobs or min(args.runs, os.cpu_count() or 1)
-    check_memory(sc, len(sc.robots), jobs, source=args.config)
+    check_memory(sc, len(sc.robots), jobs, source=args.config, team_arrays=True)
+    try:  # what the simulator would refuse, before any run starts
+        resolve("sim.check_runnable")(sc, args.log)
+    except ConfigError as exc:
+        raise ConfigError(exc.reason, source=args.config, key=exc.key) from None
     t0 = time.perf_counter()
     results = _simulate(sc, seeds, jobs, args.quiet, args.log)
     wall = time.perf_counter() - t0

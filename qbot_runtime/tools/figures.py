@@ -11,11 +11,13 @@ run in which, with the first round's settings, a cloud collapsed 1.6 m from the 
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 import numpy as np
 
 from qbot_runtime.config.scenario import Scenario, load_scenario
+from qbot_runtime.errors import ConfigError
 
 #: the settings of the first round (before issue 13), as --set overrides
 FIRST_ROUND = ("particle_filter.roughening=0.05", "particle_filter.min_jitter=0.002", "trigger.rule=floor",
@@ -97,7 +99,11 @@ def main(argv=None) -> int:
     c.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a key in both runs (e.g. particle_filter.particles=2000)")
     args = ap.parse_args(argv)
-    print(collapse_figure(args.out, args.config, args.seed, tuple(args.overrides)))
+    try:
+        print(collapse_figure(args.out, args.config, args.seed, tuple(args.overrides)))
+    except ConfigError as exc:  # one line, as the qbot commands give it
+        print(f"figures: error: {exc}", file=sys.stderr)
+        return 2
     return 0
 
 

@@ -25,6 +25,19 @@ def _pyplot():
     return plt
 
 
+#: teams larger than this get no per-robot legend (and one pooled inter-event histogram):
+#: a legend of hundreds of entries is slow to place and says nothing
+LEGEND_MAX = 12
+
+
+def _paths_with_gaps(xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Every robot's path of ``xy`` (robots, K, 2) as one x and one y array, NaN between
+    robots: one line artist for the whole team."""
+    gap = np.full((xy.shape[0], 1, 2), np.nan)
+    flat = np.concatenate([xy, gap], axis=1).reshape(-1, 2)
+    return flat[:, 0], flat[:, 1]
+
+
 def plot_runs(sc: Scenario, results, out_dir: Path) -> list[Path]:
     plt = _pyplot()
     out_dir = Path(out_dir)
@@ -41,11 +54,10 @@ def plot_runs(sc: Scenario, results, out_dir: Path) -> list[Path]:
         k = int(np.searchsorted(run.t, tt - 1e-9))
         k = min(k, len(run.t) - 1)
         cs = ax.contourf(gx, gy, field, levels=20, cmap="viridis")
-        for i in range(len(run.ids)):
-            ax.plot(run.hand[i, : k + 1, 0], run.hand[i, : k + 1, 1], "k-", lw=1)
-            ax.plot(*run.hand[i, 0], "o", color="red", ms=5)
-            ax.plot(*run.hand[i, k], "*", color="yellow", mec="k", mew=0.4, ms=11)
-            ax.plot(*run.fused[i, k], "x", color="white", ms=6)
+        ax.plot(*_paths_with_gaps(run.hand[:, : k + 1]), "k-", lw=1)  # one artist for the team
+        ax.plot(run.hand[:, 0, 0], run.hand[:, 0, 1], "o", color="red", ms=5, ls="none")
+        ax.plot(run.hand[:, k, 0], run.hand[:, k, 1], "*", color="yellow", mec="k", mew=0.4, ms=11, ls="none")
+        ax.plot(run.fused[:, k, 0], run.fused[:, k, 1], "x", color="white", ms=6, ls="none")
         ax.plot(*sc.source, "*", color="red", mec="k", ms=18)
         ax.set_xlim(a.x_min, a.x_max)
         ax.set_ylim(a.y_min, a.y_max)
@@ -78,7 +90,8 @@ def plot_runs(sc: Scenario, results, out_dir: Path) -> list[Path]:
         ax.set_ylabel("localisation error (m)")
         ax.set_yscale("log")
         ax.grid(True, which="both", alpha=0.3)
-        ax.legend()
+        if len(run.ids) <= LEGEND_MAX:
+            ax.legend()
     fig.savefig(paths[1], dpi=110)
     plt.close(fig)
     return paths
@@ -100,7 +113,8 @@ def plot_distributions(sc: Scenario, results, out_dir: Path) -> list[Path]:
         ax.plot(x, le[:, k], "o", alpha=0.6, ms=5)
         ax.hlines([np.median(le[:, k]), np.percentile(le[:, k], 90)], k - 0.3, k + 0.3, colors=["k", "tab:red"],
                   linestyles=["-", "--"])
-    ax.set_xticks(range(len(ids)), [f"robot {rid}" for rid in ids])
+    step = max(1, len(ids) // LEGEND_MAX)  # at most about LEGEND_MAX labels
+    ax.set_xticks(range(0, len(ids), step), [f"robot {rid}" for rid in ids[::step]])
     ax.set_yscale("log")
     ax.set_ylabel("final LE_i (m)")
     ax.set_title(f"{sc.name}: LE_i over {len(results)} run(s); median (black), 90th percentile (red dashed)")
@@ -110,12 +124,14 @@ def plot_distributions(sc: Scenario, results, out_dir: Path) -> list[Path]:
 
     fig, ax = plt.subplots(figsize=(7, 4.5), constrained_layout=True)
     dt = sc.sim.dt
-    for k, rid in enumerate(ids):
-        gaps = np.concatenate([np.diff(np.asarray(r.event_t[k])) for r in results if len(r.event_t) > k]
-                              or [np.zeros(0)])
+    groups = [([k], f"robot {rid}") for k, rid in enumerate(ids)] if len(ids) <= LEGEND_MAX else \
+        [(list(range(len(ids))), f"all {len(ids)} robots")]
+    for members, name in groups:
+        gaps = np.concatenate([np.diff(np.asarray(r.event_t[k])) for r in results for k in members
+                               if len(r.event_t) > k] or [np.zeros(0)])
         if len(gaps):
             bins = np.geomspace(max(dt, gaps.min()), max(gaps.max(), 2 * dt), 40)
-            ax.hist(gaps, bins=bins, histtype="step", lw=1.5, label=f"robot {rid} ({len(gaps)} intervals)")
+            ax.hist(gaps, bins=bins, histtype="step", lw=1.5, label=f"{name} ({len(gaps)} intervals)")
     ax.set_xscale("log")
     ax.set_xlabel("time between two events of a robot (s)")
     ax.set_ylabel("count")

@@ -169,6 +169,9 @@ def plan_sweep(config_path, grid: dict[str, list], runs: int, seed: int | None =
         raise ConfigError(f"must be an integer >= 1, got {runs!r}", source="--runs")
     if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int)):
         raise ConfigError(f"must be an integer, got {seed!r}", source="--seed")
+    from qbot_runtime.registry import resolve
+
+    runnable = resolve("sim.check_runnable")
     overrides = list(overrides)
     combos, tasks = [], []
     for combo in combinations(grid):
@@ -176,6 +179,10 @@ def plan_sweep(config_path, grid: dict[str, list], runs: int, seed: int | None =
         seed0 = sc.sim.seed if seed is None else seed
         seeds = [seed0 + k for k in range(runs)]
         label, digest = combo_label(combo), scenario_digest(sc)
+        try:
+            runnable(sc, None)  # what a worker would refuse, now
+        except ConfigError as exc:
+            raise ConfigError(exc.reason, source=f"{config_path} [{label}]", key=exc.key) from None
         if any(label == c[0] for c in combos):
             raise ConfigError(f"combination {label!r} appears twice", source="--grid")
         combos.append((label, combo, seeds))
@@ -364,7 +371,8 @@ def run_sweep(config_path, grid: dict[str, list], runs: int, seed: int | None = 
     if scheduler is None:  # the local pool: every combination's filters must fit here
         workers = jobs or min(len(tasks), os.cpu_count() or 1)
         for t in {t.label: t for t in tasks}.values():
-            check_memory(t.scenario, len(t.scenario.robots), workers, source=str(config_path))
+            check_memory(t.scenario, len(t.scenario.robots), workers, source=str(config_path),
+                         team_arrays=True)
     done: dict[tuple[str, int], dict] = {}
     sink = None
     if out_dir is not None:

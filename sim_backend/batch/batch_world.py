@@ -82,7 +82,7 @@ import numpy as np
 from qbot_runtime.config.scenario import Scenario
 from qbot_runtime.errors import ConfigError
 from qbot_runtime.algorithm.event_trigger import communication_frequency
-from qbot_runtime.algorithm.graph import spectral_norm
+from qbot_runtime.algorithm.graph import RecentCache, spectral_norm
 from qbot_runtime.algorithm.counter_stream import new_key
 from qbot_runtime.algorithm.pf_kernels import (cloud_spread, counter_normals_into, gather, jitter, reseed_indexes,
                                                resample_systematic)
@@ -102,6 +102,9 @@ _SENSOR_BLOCK = 1024  #: sensor noise is drawn this many ticks ahead (a generato
 
 _defaults = threading.local()
 
+
+#: bytes of view patterns each of the ||M|| caches keeps (graph.RecentCache)
+M_CACHE_BYTES = 64 << 20
 
 def set_default_threads(threads: int | None) -> None:
     """Threads of every BatchWorld this thread makes without ``threads=`` (None: all cores).
@@ -337,8 +340,8 @@ class BatchWorld:
         self.view_adj = np.zeros((n, n, n), bool)  #: [r, j, k]: j, k within range as r heard them
         self.view_budget = np.full(n, -1.0)  #: slack of r's view at its last evaluation (receive)
         self.view_moved = np.zeros(n)  #: path of r's view's positions since then
-        self._m_cache: dict[bytes, float] = {}  #: M of a view (its bytes) -> ||M||
-        self._view_cache: dict[bytes, float] = {}  #: view_keys key -> ||M||
+        self._m_cache = RecentCache(M_CACHE_BYTES)  #: M of a view (its bytes) -> ||M||
+        self._view_cache = RecentCache(M_CACHE_BYTES)  #: view_keys key -> ||M||
         self._keys = np.zeros((n, (1 + n + n * (n - 1) // 2 + 7) // 8), np.uint8)
         self._view_m = np.zeros((n + 1, n + 1))  #: scratch for one view's M
         self.m_computed = 0  #: spectral norms computed (cache misses)
@@ -513,7 +516,8 @@ class BatchWorld:
             key = keys[c].tobytes()
             val = self._view_cache.get(key)
             if val is None:
-                val = self._view_cache[key] = self._view_norm(i)
+                val = self._view_norm(i)
+                self._view_cache.put(key, val)
             self.m_norm[i] = val
         self.m_linked[rows] = self.linked[rows]
         self.view_changed[rows] = False
@@ -525,7 +529,8 @@ class BatchWorld:
         sig = m.tobytes()  # M fixes (a, b): its off-diagonal is -a, its diagonal degree + b
         val = self._m_cache.get(sig)
         if val is None:
-            val = self._m_cache[sig] = spectral_norm(m.copy())
+            val = spectral_norm(m.copy())
+            self._m_cache.put(sig, val)
             self.m_computed += 1
         return val
 

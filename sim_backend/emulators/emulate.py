@@ -38,7 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
-from qbot_runtime.config.scenario import load_scenario
+from qbot_runtime.config.scenario import check_on_air, load_scenario
 from qbot_runtime.config.robot_file import DevicesSection, RobotFile, SecuritySection, StationSection, dump_robot_file
 from qbot_runtime.config.station_file import StationFile, dump_station_file
 
@@ -66,6 +66,7 @@ class Emulation:
         self.scenario_path = Path(scenario_path)
         self.overrides = list(overrides)
         self.sc = load_scenario(self.scenario_path, self.overrides)
+        check_on_air(self.sc, "qbot emulate", str(self.scenario_path))  # robot files, XBee radios
         self.out = Path(out_dir).absolute()  # device URLs need absolute paths (xbee://sil/... would name a host)
         self.seed = seed
         self.base_kind = base
@@ -172,7 +173,9 @@ class Emulation:
         _stable_name(self.device_path(kind, rid), dev.port)
         return dev
 
-    STATION_ADDRESS = 0x0013A200400000FA
+    #: the station module's 64-bit address: the robots' base + 256, which no robot's is (a robot's
+    #: radio is base + its id, 1..254)
+    STATION_ADDRESS = 0x0013A20040000100
 
     def _station_radio(self) -> None:
         """The station's module: at the arena's centre, heard everywhere in the arena."""
