@@ -142,15 +142,15 @@ def test_memory_check_counts_filters_and_processes():
 
 
 def test_memory_check_counts_a_large_teams_arrays_in_the_simulator():
-    """The batch world's views of every pair grow as n^3: 1 000 robots need about 1.2 GB a
+    """The batch world's views of every pair grow as n^3: 1 000 robots need about 1.3 GB a
     process beyond their filters, which a simulator's check counts and a robot's does not."""
     from qbot_runtime.config.limits import team_bytes
     from qbot_runtime.config.scenario import grid_team
 
     sc = grid_team(load_scenario(CONFIG / "paper_case1.yaml", ["particle_filter.particles=100",
                                                                "arena.y_max=60"]), 1000, spacing=0.5, cols=40)
-    assert 1.1e9 < team_bytes(sc) < 1.3e9
-    check_memory(sc, 1000, 2, available=10**10)  # 2 x (1.2 GB + 16 MB): fits in 10 GB
+    assert 1.2e9 < team_bytes(sc) < 1.4e9
+    check_memory(sc, 1000, 2, available=10**10)  # 2 x (1.3 GB + 16 MB): fits in 10 GB
     check_memory(sc, 1000, 2, available=10**9)  # a robot's check: its filter only
     with pytest.raises(ConfigError, match=r"robots: a team of 1000 robots needs about 2.\d+ GB in the simulator "
                                           r"\(2 processes at once\); this machine has 1 GB"):

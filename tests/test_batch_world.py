@@ -291,8 +291,9 @@ def test_a_team_of_three_hundred_robots_runs_in_the_batch_world():
     sc = bench_scenario(300, 50, duration=0.01)
     assert len(sc.robots) == 300 and sc.robots[-1].id == 300
     w = BatchWorld(sc, 1, threads=1)
-    w.run()
-    assert w.radio_received.min() > 0  # every robot, ids over 254 too, hears its grid neighbours
+    r = w.run()
+    assert len(r.events) == len(r.ids) == 300
+    assert w.radio_received.min() > 0  # every robot hears its grid neighbours
 
 
 def test_bounded_m_caches_change_no_number(monkeypatch):

@@ -3,6 +3,7 @@
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -155,10 +156,11 @@ def test_sim_refuses_what_no_simulator_runs_before_a_run(tmp_path, capsys):
     assert main(["sim", CASE1, "--set", "robots.0.id=300", *SHORT]) == 0  # without logs it runs
 
 
-def test_plots_of_a_large_team_draw_it_as_one_line_and_pool_the_legends(tmp_path):
-    """Over LEGEND_MAX robots the figures keep no per-robot legend; the paths of the whole team
-    are one line with a gap (NaN) between robots."""
-    import matplotlib.image
+def test_plots_of_a_large_team_draw_it_as_one_line_and_pool_the_legends(tmp_path, monkeypatch):
+    """Over LEGEND_MAX robots the figures keep no per-robot legend (one pooled inter-event
+    histogram, at most LEGEND_MAX tick labels); the team's paths are one line a panel, with a
+    gap (NaN) between robots. A three-robot team keeps its legends."""
+    import matplotlib.figure
 
     from qbot_runtime.config.scenario import grid_team, load_scenario
     from qbot_runtime.tools import plots
@@ -167,9 +169,32 @@ def test_plots_of_a_large_team_draw_it_as_one_line_and_pool_the_legends(tmp_path
     hand = np.arange(2 * 3 * 2, dtype=float).reshape(2, 3, 2)
     x, y = plots._paths_with_gaps(hand)
     assert list(x[:3]) == [0.0, 2.0, 4.0] and np.isnan(x[3]) and list(y[4:7]) == [7.0, 9.0, 11.0]
-    sc = grid_team(load_scenario(CONFIG / "paper_case1.yaml", ["particle_filter.particles=100", "sim.duration=0.2"]),
-                   plots.LEGEND_MAX + 8, spacing=1.5)
-    runs = [run_once(sc, s) for s in (1, 2)]
-    written = plots.plot_runs(sc, runs, tmp_path) + plots.plot_distributions(sc, runs, tmp_path)
-    for png in written:
-        assert matplotlib.image.imread(png).shape[0] > 300  # drawn, not an empty canvas
+    saved = {}
+    real = matplotlib.figure.Figure.savefig
+
+    def keep(fig, path, *a, **k):
+        saved[Path(path).name] = fig
+        return real(fig, path, *a, **k)
+
+    monkeypatch.setattr(matplotlib.figure.Figure, "savefig", keep)
+    base = load_scenario(CONFIG / "paper_case1.yaml", ["particle_filter.particles=100", "sim.duration=0.2"])
+    for n in (3, plots.LEGEND_MAX + 8):
+        sc = base if n == 3 else grid_team(base, n, spacing=1.5)
+        runs = [run_once(sc, s) for s in (1, 2)]
+        saved.clear()
+        plots.plot_runs(sc, runs, tmp_path)
+        plots.plot_distributions(sc, runs, tmp_path)
+        panel = saved["trajectories.png"].axes[0]
+        paths = [ln for ln in panel.get_lines() if ln.get_linestyle() == "-"]
+        assert len(paths) == 1 and np.isnan(paths[0].get_xdata()).sum() == n  # one artist, a gap a robot
+        le_axes = saved["localisation_error.png"].axes
+        hist = saved["inter_event_times.png"].axes[0]
+        ticks = saved["le_distribution.png"].axes[0].get_xticklabels()
+        if n == 3:
+            assert all(ax.get_legend() is not None for ax in le_axes)
+            assert len(hist.get_legend().get_texts()) == 3 and len(ticks) == 3
+        else:
+            assert all(ax.get_legend() is None for ax in le_axes)
+            (text,) = hist.get_legend().get_texts()
+            assert text.get_text().startswith(f"all {n} robots")
+            assert len(ticks) <= plots.LEGEND_MAX

@@ -16,6 +16,8 @@ from qbot_runtime.errors import ConfigError
 
 BYTES_PER_PARTICLE = 160
 HEADROOM = 0.8  #: at most this fraction of the available memory is planned for the filters
+#: the batch simulator's two ||M|| caches at their fullest (sim_backend.batch.batch_world.M_CACHE_BYTES)
+M_CACHES_BYTES = 2 * (64 << 20)
 
 
 def available_memory() -> int | None:
@@ -40,10 +42,11 @@ def _gb(n: float) -> str:
 def team_bytes(sc) -> int:
     """The batch simulator's arrays of a team of n robots beyond its filters: each robot's view
     of every pair (n^3 bools, and the view keys, n^3 / 16 bytes), the neighbour tables and the
-    packets in flight (about 110 + D bytes per robot pair, D = radio.latency / sim.dt)."""
+    packets in flight (about 110 + D bytes per robot pair, D = radio.latency / sim.dt), and at
+    most :data:`M_CACHES_BYTES` of its ||M|| caches."""
     n = len(sc.robots)
     delay = max(1, int(round(sc.radio.latency / sc.sim.dt)))
-    return n ** 3 + n ** 3 // 16 + n * n * (110 + delay)
+    return n ** 3 + n ** 3 // 16 + n * n * (110 + delay) + M_CACHES_BYTES
 
 
 def check_memory(sc, filters: int, processes: int = 1, source: str | None = None,

@@ -331,7 +331,7 @@ def cmd_sim(args) -> int:
     seed0 = sc.sim.seed if args.seed is None else args.seed
     seeds = [seed0 + k for k in range(args.runs)]
     jobs = args.jobs or min(args.runs, os.cpu_count() or 1)
-    check_memory(sc, len(sc.robots), jobs, source=args.config, team_arrays=True)
+    check_memory(sc, len(sc.robots), min(jobs, args.runs), source=args.config, team_arrays=True)
     try:  # what the simulator would refuse, before any run starts
         resolve("sim.check_runnable")(sc, args.log)
     except ConfigError as exc:

@@ -113,7 +113,7 @@ def plot_distributions(sc: Scenario, results, out_dir: Path) -> list[Path]:
         ax.plot(x, le[:, k], "o", alpha=0.6, ms=5)
         ax.hlines([np.median(le[:, k]), np.percentile(le[:, k], 90)], k - 0.3, k + 0.3, colors=["k", "tab:red"],
                   linestyles=["-", "--"])
-    step = max(1, len(ids) // LEGEND_MAX)  # at most about LEGEND_MAX labels
+    step = -(-len(ids) // LEGEND_MAX)  # at most LEGEND_MAX labels
     ax.set_xticks(range(0, len(ids), step), [f"robot {rid}" for rid in ids[::step]])
     ax.set_yscale("log")
     ax.set_ylabel("final LE_i (m)")

@@ -371,7 +371,7 @@ def run_sweep(config_path, grid: dict[str, list], runs: int, seed: int | None = 
     if scheduler is None:  # the local pool: every combination's filters must fit here
         workers = jobs or min(len(tasks), os.cpu_count() or 1)
         for t in {t.label: t for t in tasks}.values():
-            check_memory(t.scenario, len(t.scenario.robots), workers, source=str(config_path),
+            check_memory(t.scenario, len(t.scenario.robots), min(workers, len(tasks)), source=str(config_path),
                          team_arrays=True)
     done: dict[tuple[str, int], dict] = {}
     sink = None
