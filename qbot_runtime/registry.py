@@ -15,8 +15,8 @@ from .errors import ConfigError
 BACKENDS: dict[str, str] = {
     # the in-process simulator: run_once(scenario, seed, progress=None) -> RunResult
     "sim.run_once": "sim_backend.runs:run_once",
-    # whether run_once would run a scenario (ConfigError naming the key if not): check_runnable(scenario, log_dir)
-    "sim.check_runnable": "sim_backend.runs:check_runnable",
+    # the simulator run_once would use, ConfigError naming the key if none: choose_simulator(scenario, log_dir)
+    "sim.choose_simulator": "sim_backend.runs:choose_simulator",
     # threads of the in-process simulator's runs made by this thread: set_default_threads(n)
     "sim.set_default_threads": "sim_backend.batch.batch_world:set_default_threads",
     # every emulated device of a team: Emulation(scenario_path, out_dir, ...)

@@ -16,14 +16,10 @@ from sim_backend.inprocess.world import World
 from sim_backend.results import RunResult
 
 
-def check_runnable(scenario: Scenario, log_dir=None) -> None:
-    """Raise ConfigError (naming the key) unless a simulator can run ``scenario`` as asked:
-    what :func:`run_once` would refuse, found before any run starts (``qbot sim``, ``qbot sweep``)."""
-    _choose(scenario, log_dir)
-
-
-def _choose(scenario: Scenario, log_dir) -> str:
-    """'batch' or 'world': the simulator of ``scenario`` (see :func:`run_once`)."""
+def choose_simulator(scenario: Scenario, log_dir=None) -> str:
+    """'batch' or 'world': the simulator :func:`run_once` runs ``scenario`` in; ConfigError
+    (naming the key) when neither can run it as asked. ``qbot sim`` and ``qbot sweep`` ask it
+    before any run starts."""
     backend = scenario.sim.backend
     if backend == "world":
         check_on_air(scenario, "sim.backend 'world' (the per-robot simulator)")
@@ -49,8 +45,8 @@ def run_once(scenario: Scenario, seed: int, progress=None, log_dir=None) -> RunR
 
     ``sim.backend`` picks the simulator: the vectorised :class:`~sim_backend.batch.batch_world.BatchWorld`
     (``auto`` when the scenario allows it and no logs are asked for) or :class:`World`.
-    Raises ConfigError as :func:`check_runnable`.
+    Raises ConfigError as :func:`choose_simulator`.
     """
-    if _choose(scenario, log_dir) == "batch":
+    if choose_simulator(scenario, log_dir) == "batch":
         return run_batch(scenario, seed, progress)  # its helper threads stop at the end
     return World(scenario, seed, log_dir).run(progress)

@@ -61,12 +61,11 @@ def check_memory(sc, filters: int, processes: int = 1, source: str | None = None
     need = filters_need + team_need
     have = available_memory() if available is None else available
     if have is not None and need > HEADROOM * have:
-        per = f" in each of {processes} processes" if processes > 1 else ""
         if team_need > filters_need:
             at_once = f" ({processes} processes at once)" if processes > 1 else ""
             raise ConfigError(f"a team of {len(sc.robots)} robots needs about {_gb(need)} in the simulator{at_once}; "
                               f"this machine has {_gb(have)} of memory available", source=source or sc.name,
                               key="robots")
-        who = f"{filters} filter(s)" + per
+        who = f"{filters} filter(s)" + (f" in each of {processes} processes" if processes > 1 else "")
         raise ConfigError(f"{n} particles for {who} need about {_gb(need)}; this machine has {_gb(have)} "
                           "of memory available", source=source or sc.name, key="particle_filter.particles")

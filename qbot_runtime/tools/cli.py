@@ -333,7 +333,7 @@ def cmd_sim(args) -> int:
     jobs = args.jobs or min(args.runs, os.cpu_count() or 1)
     check_memory(sc, len(sc.robots), min(jobs, args.runs), source=args.config, team_arrays=True)
     try:  # what the simulator would refuse, before any run starts
-        resolve("sim.check_runnable")(sc, args.log)
+        resolve("sim.choose_simulator")(sc, args.log)
     except ConfigError as exc:
         raise ConfigError(exc.reason, source=args.config, key=exc.key) from None
     t0 = time.perf_counter()

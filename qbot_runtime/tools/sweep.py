@@ -171,7 +171,7 @@ def plan_sweep(config_path, grid: dict[str, list], runs: int, seed: int | None =
         raise ConfigError(f"must be an integer, got {seed!r}", source="--seed")
     from qbot_runtime.registry import resolve
 
-    runnable = resolve("sim.check_runnable")
+    runnable = resolve("sim.choose_simulator")
     overrides = list(overrides)
     combos, tasks = [], []
     for combo in combinations(grid):
@@ -179,12 +179,12 @@ def plan_sweep(config_path, grid: dict[str, list], runs: int, seed: int | None =
         seed0 = sc.sim.seed if seed is None else seed
         seeds = [seed0 + k for k in range(runs)]
         label, digest = combo_label(combo), scenario_digest(sc)
+        if any(label == c[0] for c in combos):
+            raise ConfigError(f"combination {label!r} appears twice", source="--grid")
         try:
             runnable(sc, None)  # what a worker would refuse, now
         except ConfigError as exc:
             raise ConfigError(exc.reason, source=f"{config_path} [{label}]", key=exc.key) from None
-        if any(label == c[0] for c in combos):
-            raise ConfigError(f"combination {label!r} appears twice", source="--grid")
         combos.append((label, combo, seeds))
         tasks += [_Task(label, combo, s, sc, digest) for s in seeds]
     return combos, tasks
