@@ -133,3 +133,164 @@ def test_the_station_layout_in_docs_is_the_generators():
     assert doc == station_layout([1, 2, 3], cfg)
     plots = [v for k, v in doc["configById"].items() if k.startswith("Plot!")]
     assert all(p["paths"][0]["value"].startswith("/robot1/status.") for p in plots)
+
+
+# -- who may connect (issue 22): the Origin rule in front of the sdk's server --------------------
+def _head(origin=None, host="127.0.0.1:8765", extra=()):
+    lines = ["GET / HTTP/1.1", f"Host: {host}" if host is not None else None, "Upgrade: websocket",
+             "Connection: Upgrade", "Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==", "Sec-WebSocket-Version: 13",
+             "Sec-WebSocket-Protocol: foxglove.sdk.v1", None if origin is None else f"Origin: {origin}", *extra]
+    return "\r\n".join(x for x in lines if x is not None).encode("latin-1")
+
+
+@pytest.mark.parametrize("origin, host, allowed", [
+    (None, "127.0.0.1:8765", True),  # not a browser: qbot live-view, Foxglove desktop
+    (None, "attacker.example:8765", True),  # ... whatever Host it names (no page is involved)
+    ("http://127.0.0.1:8765", "127.0.0.1:8765", True),  # same origin, loopback
+    ("http://LOCALHOST:8765", "localhost:8765", True),
+    ("http://view.localhost:8765", "view.localhost:8765", True),  # RFC 6761: never sent to DNS
+    ("http://[::1]:8765", "[::1]:8765", True),
+    ("http://127.0.0.1", "127.0.0.1", True),  # default port on both sides
+    ("http://127.0.0.1:80", "127.0.0.1", True),
+    ("https://app.foxglove.dev", "127.0.0.1:8765", True),  # allowed explicitly (the rule's origins)
+    ("https://app.foxglove.dev:443", "127.0.0.1:8765", True),
+    ("http://app.foxglove.dev", "127.0.0.1:8765", False),  # another scheme is another origin
+    ("https://app.foxglove.dev.attacker.example", "127.0.0.1:8765", False),
+    ("http://attacker.example", "127.0.0.1:8765", False),  # a foreign page
+    ("http://attacker.example:8765", "attacker.example:8765", False),  # DNS rebinding: agrees, not loopback
+    ("http://127.0.0.1:9000", "127.0.0.1:8765", False),  # another port is another origin
+    ("https://127.0.0.1:8765", "127.0.0.1:8765", True),
+    ("http://127.0.0.1:8765", None, False),  # an Origin and no Host
+    ("null", "127.0.0.1:8765", False),  # a sandboxed page or a file
+    ("file://", "127.0.0.1:8765", False),
+    ("http://127.0.0.1:8765/path", "127.0.0.1:8765", False),
+    ("http://station.lab:8765", "station.lab:8765", True),  # a name given in hosts
+    ("http://10.0.0.5:8765", "10.0.0.5:8765", False),  # not loopback, not bound, not given
+])
+def test_the_origin_rule(origin, host, allowed):
+    from qbot_runtime.tools.ws_front import OriginRule
+
+    rule = OriginRule("127.0.0.1", origins=["https://App.Foxglove.dev/"], hosts=["station.lab"])
+    verdict = rule.check(_head(origin, host))
+    assert (verdict is None) is allowed, verdict
+    if not allowed:
+        assert verdict[0] == 403
+
+
+def test_the_origin_rule_refuses_what_is_not_one_clean_upgrade():
+    from qbot_runtime.tools.ws_front import OriginRule
+
+    rule = OriginRule("192.168.7.2")  # bound to a lab address: a Host naming it is this station
+    assert rule.check(_head("http://192.168.7.2:8765", "192.168.7.2:8765")) is None
+    assert rule.check(_head("http://192.168.7.3:8765", "192.168.7.3:8765"))[0] == 403
+    two = _head("http://127.0.0.1:8765", "127.0.0.1:8765", extra=["Origin: http://attacker.example"])
+    assert rule.check(two)[0] == 403
+    twice = _head("http://127.0.0.1:8765", "127.0.0.1:8765", extra=["Origin: http://127.0.0.1:8765"])
+    assert rule.check(twice)[0] == 403
+    hosts = _head("http://127.0.0.1:8765", "127.0.0.1:8765", extra=["Host: attacker.example:8765"])
+    assert rule.check(hosts)[0] == 403
+    legacy = _head(None, "127.0.0.1:8765", extra=["Sec-WebSocket-Origin: http://attacker.example"])
+    assert rule.check(legacy)[0] == 403  # the old drafts' header counts as an Origin
+    assert rule.check(_head().replace(b"Upgrade: websocket\r\n", b""))[0] == 400
+    assert rule.check(_head().replace(b"GET / HTTP/1.1", b"POST / HTTP/1.1"))[0] == 400
+    assert rule.check(_head(None) + b"\r\n folded")[0] == 400
+    from qbot_runtime.errors import ConfigError
+
+    for bad in ("null", "*", "https://app.foxglove.dev/layouts", "app.foxglove.dev"):
+        with pytest.raises(ConfigError):
+            OriginRule("127.0.0.1", origins=[bad])
+
+
+def _first_ops(port, *, origin=None, name="127.0.0.1", seconds=10.0):
+    """Connect as a client would whose URL names ``name`` (the socket goes to 127.0.0.1 whatever
+    the name) and return the ops it got before the first advertise."""
+    import socket
+
+    sock = socket.create_connection(("127.0.0.1", port), timeout=seconds)
+    ops = []
+    with connect(f"ws://{name}:{port}", sock=sock, origin=origin, subprotocols=["foxglove.sdk.v1"],
+                 proxy=None, open_timeout=seconds) as ws:
+        end = time.monotonic() + seconds
+        while time.monotonic() < end and "advertise" not in ops:
+            m = ws.recv(timeout=max(0.01, end - time.monotonic()))
+            if isinstance(m, str):
+                ops.append(json.loads(m)["op"])
+    return ops
+
+
+def _refused(port, *, origin, name="127.0.0.1"):
+    """The status a client got that was refused (the front's answer, read to the end)."""
+    from websockets.exceptions import InvalidStatus
+
+    with pytest.raises(InvalidStatus) as err:
+        _first_ops(port, origin=origin, name=name)
+    return err.value.response.status_code, err.value.response.body
+
+
+def _raw(port, head: bytes) -> bytes:
+    import socket
+
+    with socket.create_connection(("127.0.0.1", port), timeout=10) as s:
+        s.sendall(head + b"\r\n\r\n")
+        got = b""
+        while True:
+            part = s.recv(65536)
+            if not part:
+                return got
+            got += part
+
+
+def test_the_live_view_serves_clients_without_an_origin_or_of_its_own_and_refuses_pages(station_files):
+    cfg, _ = station_files
+    view = LiveView(cfg, port=0, origins=["https://app.foxglove.dev"])
+    station = Station(cfg, ListRadio(), log=None, on_message=view.on_message)
+    view.attach(station)
+    view.tick()  # /arena and the robots' channels exist: a client let in is told of them
+    port = view.port
+    try:
+        assert _first_ops(port)[:2] == ["serverInfo", "advertise"]  # qbot live-view, Foxglove desktop
+        assert "advertise" in _first_ops(port, origin=f"http://127.0.0.1:{port}")  # same origin
+        assert "advertise" in _first_ops(port, origin=f"http://localhost:{port}", name="localhost")
+        assert "advertise" in _first_ops(port, origin="https://app.foxglove.dev")  # allowed explicitly
+        assert view.front.relayed == 4 and view.front.refused == 0
+        # a page of another site, and one whose name was re-pointed at 127.0.0.1 (DNS rebinding)
+        assert _refused(port, origin="https://attacker.example")[0] == 403
+        status, body = _refused(port, origin=f"http://attacker.example:{port}", name="attacker.example")
+        assert status == 403 and b"rebinding" in body
+        assert _refused(port, origin="null")[0] == 403
+        # what a refused browser gets, byte for byte: the front's 403 and nothing of the sdk's
+        got = _raw(port, _head("https://attacker.example", f"127.0.0.1:{port}"))
+        assert got.startswith(b"HTTP/1.1 403 Forbidden\r\n")
+        assert b"serverInfo" not in got and b"advertise" not in got and b"/arena" not in got
+        assert _raw(port, b"GET / HTTP/1.1\r\nHost: 127.0.0.1").startswith(b"HTTP/1.1 400 ")  # not an upgrade
+        assert view.front.relayed == 4 and view.front.refused == 5
+        assert all(status in (400, 403) for status, _ in view.front.refusals)
+        assert _first_ops(port)[:2] == ["serverInfo", "advertise"]  # the front goes on serving
+    finally:
+        view.close()
+
+
+def test_the_foxglove_server_behind_the_front_takes_no_browser(station_files):
+    import socket
+    import ssl
+
+    cfg, _ = station_files
+    view = LiveView(cfg, port=0)
+    try:
+        back = view.backend_port
+        assert back != view.port
+        # a browser speaking plain ws:// to it gets no WebSocket (the server speaks TLS only) ...
+        with pytest.raises(Exception) as plain:  # noqa: PT011 - a refused handshake, whichever way it ends
+            with connect(f"ws://127.0.0.1:{back}", proxy=None, subprotocols=["foxglove.sdk.v1"], open_timeout=5):
+                pass
+        assert not isinstance(plain.value, AssertionError)
+        # ... and no wss:// either: a browser checks the certificate, and nothing trusts this one
+        with socket.create_connection(("127.0.0.1", back), timeout=5) as raw:
+            with pytest.raises(ssl.SSLCertVerificationError):
+                ssl.create_default_context().wrap_socket(raw, server_hostname="127.0.0.1")
+    finally:
+        view.close()
+    import socket as s2
+
+    with pytest.raises(OSError):  # closed: both ports are free again
+        s2.create_connection(("127.0.0.1", view.port), timeout=2).close()

@@ -17,6 +17,12 @@ channels of a merged trial (``qbot log merge``) so one layout serves both:
 ``/station/notes``      qbot.LiveNote          what the station tells the operator (acks, refusals)
 
 Log times are the station's wall clock (UTC ns). ``docs/foxglove-station-layout.json`` opens it.
+
+Who may connect (issue 22): the sdk's server listens on an ephemeral loopback port with TLS and a
+certificate of this run that no browser trusts; the port the operator gives is a front
+(:mod:`qbot_runtime.tools.ws_front`) that relays a WebSocket upgrade only if it has no
+``Origin`` (not a browser), an ``Origin`` in ``origins``, or the same origin as a loopback
+``Host`` (or the bind address, or one of ``hosts``), and answers anything else with a 403.
 """
 
 from __future__ import annotations
@@ -60,15 +66,29 @@ class LiveView:
 
     SCENE_PERIOD, PATH_PERIOD, ARENA_PERIOD = 0.1, 1.0, 2.0
 
-    def __init__(self, cfg, port: int = 8765, host: str = "127.0.0.1", wall=time.time):
+    def __init__(self, cfg, port: int = 8765, host: str = "127.0.0.1", wall=time.time, origins=(), hosts=()):
+        """``origins``: the browser origins allowed besides none and same-origin (e.g.
+        ``https://app.foxglove.dev``); ``hosts``: names a same-origin request's ``Host`` may
+        carry besides loopback and ``host`` (see :class:`~qbot_runtime.tools.ws_front.OriginRule`)."""
         import foxglove
 
+        from qbot_runtime.tools.ws_front import OriginFront, OriginRule, ephemeral_certificate
+
+        rule = OriginRule(host, origins, hosts)  # a bad --web-origin is refused before anything opens
+        cert, key = ephemeral_certificate()
         self._fg = foxglove
         self.cfg = cfg
         self.wall = wall
         self.ctx = foxglove.Context()
-        self.server = foxglove.start_server(name="qbot station", host=host, port=port, context=self.ctx)
-        self.port = self.server.port
+        self.server = foxglove.start_server(name="qbot station", host="127.0.0.1", port=0, context=self.ctx,
+                                            tls_cert=cert, tls_key=key)
+        try:
+            self.front = OriginFront(rule, ("127.0.0.1", self.server.port), cert, host=host, port=port)
+        except BaseException:
+            self.server.stop()
+            raise
+        self.port = self.front.port  #: where clients connect (ws://host:port)
+        self.backend_port = self.server.port  #: the sdk's own server (TLS, loopback), for tests
         self._channels: dict[str, object] = {}
         sc = cfg.scenario
         a = sc.arena
@@ -143,10 +163,11 @@ class LiveView:
             self._notes_seen = st.note_count
 
     def close(self) -> None:
-        try:
-            self.server.stop()
-        except Exception:  # noqa: BLE001
-            pass
+        for stop in (self.front.close, self.server.stop):
+            try:
+                stop()
+            except Exception:  # noqa: BLE001 - close the other whatever one says
+                pass
 
 
 #: every channel of the live view and its schema, for tests and docs
