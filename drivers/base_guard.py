@@ -27,6 +27,7 @@ are kept and either side sees the other's death as end-of-file; first byte the t
 type    direction   payload
 ======  ==========  ============================================================
 ``S``   to guard    ``<dd`` wheel linear speed set-points v_l, v_r (m/s)
+``B``   to guard    ``<d`` brake (HOLD): to rest at this deceleration (m/s^2), zero held
 ``Z``   to guard    stop: zero at once, latched
 ``A``   to guard    re-arm after a timeout stop (the operator's restart)
 ``C``   to guard    close: zero, the base's shutdown bytes, release the port, exit
@@ -34,6 +35,7 @@ type    direction   payload
 ``E``   to client   UTF-8: the link could not be opened (the guard exits)
 ``F``   to client   ``<ddd`` measured v_l, v_r (m/s) over dt (s)
 ``I``   to client   JSON: the link's ``info()``, every 0.25 s
+``H``   to client   (empty) alive, every ``timeout / 4`` s at most 0.05 s
 ``T``   to client   ``<d`` the guard stopped the wheels after this many silent seconds
 ``L``   to client   UTF-8: the serial link failed (the guard exits)
 ======  ==========  ============================================================
@@ -49,9 +51,18 @@ zero at once, keeps sending zero at the base's command rate for ``linger`` s, se
 shutdown bytes and exits. The guard runs in its own session (a Ctrl-C meant for ``qbot
 run`` does not reach it), ignores SIGINT and closes the base cleanly on SIGTERM.
 
-What it cannot do: if the guard process itself is killed, the base keeps its last
-command, as without a guard; the control process then sees the guard gone (a
-DeviceIOError on the next command) and the runtime's failsafe handles a lost base.
+A guard that hangs (``SIGSTOP``, a deadlock, starved of the CPU) stops talking: the
+client's reader hears nothing from it (no ``H``, ``I`` or ``F``) for ``timeout`` s. Then it
+kills the guard (``SIGKILL`` ends a stopped process too, and the kernel releases the port),
+opens the port itself and writes zero speed there (the driver's one zero command,
+:meth:`~drivers.base_model.SerialWheelLink.write_zero`: the second path to the wheels) and
+marks the link failed, so the run goes to STOP (``base_lost``, the event naming the hung
+guard) and the runtime's reopening starts a new guard, which holds zero until the operator's
+restart. The reader judges silence only when its socket is empty, so a client that was
+itself starved reads the messages that queued meanwhile and does not take a healthy guard
+for a hung one. If the guard process itself is killed, the base keeps its last command until
+the control process sees the guard gone (end-of-file, a DeviceIOError on the next command)
+and the runtime's failsafe handles a lost base; a replugged port comes back the same way.
 """
 
 from __future__ import annotations
@@ -79,9 +90,16 @@ from .base_model import SpeedBase, WheelLink
 _SPEEDS = struct.Struct("<dd")
 _FEEDBACK = struct.Struct("<ddd")
 _SILENCE = struct.Struct("<d")
+_DECEL = struct.Struct("<d")
 _MAX_MSG = 65536
 INFO_PERIOD = 0.25  #: s between two info snapshots the guard sends
 MIN_INTERVAL = 0.005  #: s, the client's shortest interval between two set-points
+ALIVE_MAX = 0.05  #: s, the longest interval between two messages of a healthy guard
+
+
+def alive_period(timeout: float) -> float:
+    """s between the guard's alive messages: four of them fit in the client's ``timeout``."""
+    return min(ALIVE_MAX, timeout / 4.0)
 
 
 def _json(obj) -> bytes:
@@ -105,10 +123,13 @@ class GuardLink(WheelLink):
         Name in messages.
     linger : float
         Seconds the guard keeps sending zero after the control process is gone.
+    write_zero : callable, optional
+        The second path to the wheels: writes zero speed on the base's port from this
+        process (called after a hung guard is killed); None: none.
     """
 
     def __init__(self, url: str, timeout: float, open_timeout: float, *, where: str | None = None,
-                 linger: float = 0.5, python: str = sys.executable):
+                 linger: float = 0.5, python: str = sys.executable, write_zero=None):
         if not (math.isfinite(timeout) and timeout > 0):
             raise DeviceInitError(f"{url}: the guard's timeout {timeout!r} must be > 0")
         self.url, self.timeout = url, float(timeout)
@@ -120,6 +141,10 @@ class GuardLink(WheelLink):
         self.guard_stops = 0
         self._last_send = -math.inf
         self._last_speeds = (0.0, 0.0)
+        self._last_kind = b""
+        self._write_zero = write_zero
+        self.hung: str | None = None  #: what was done about a guard that stopped answering
+        self._heard = time.monotonic()  #: when the guard last said anything
         self._closed = False
         self._lock = threading.Lock()
         ours, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
@@ -165,6 +190,7 @@ class GuardLink(WheelLink):
             kind, body = data[:1], data[1:]
             if kind == b"R":
                 self._info = json.loads(body)
+                self._heard = time.monotonic()
                 return
             if kind == b"E":
                 raise DeviceInitError(body.decode("utf-8", "replace"))
@@ -178,13 +204,22 @@ class GuardLink(WheelLink):
         now = time.monotonic()
         speeds = (float(v_l), float(v_r))
         moving, was = speeds != (0.0, 0.0), self._last_speeds != (0.0, 0.0)
-        if now - self._last_send < MIN_INTERVAL and moving == was:
+        if now - self._last_send < MIN_INTERVAL and moving == was and self._last_kind == b"S":
             return
-        self._last_speeds, self._last_send = speeds, now
+        self._last_speeds, self._last_send, self._last_kind = speeds, now, b"S"
         self._send(b"S" + _SPEEDS.pack(*speeds))
 
+    def brake(self, decel: float) -> None:
+        """HOLD: the guard's link brakes to rest (it ramps, so a frozen loop cannot stop the
+        ramp; the guard's own timeout still stops the wheels if the loop stays silent)."""
+        now = time.monotonic()
+        if now - self._last_send < MIN_INTERVAL and self._last_kind == b"B":
+            return
+        self._last_send, self._last_kind = now, b"B"
+        self._send(b"B" + _DECEL.pack(float(decel)))
+
     def stop(self) -> None:
-        self._last_speeds, self._last_send = (0.0, 0.0), time.monotonic()
+        self._last_speeds, self._last_send, self._last_kind = (0.0, 0.0), time.monotonic(), b"Z"
         self._send(b"Z", wait=0.05)
 
     def rearm(self) -> None:
@@ -194,7 +229,7 @@ class GuardLink(WheelLink):
     def info(self) -> dict:
         out = dict(self._info)
         out.update({"guard_pid": self.proc.pid, "guard_timeout": self.timeout, "guard_stops": self.guard_stops,
-                    "sent_to_guard": self.sent, "send_failures": self.send_failures,
+                    "sent_to_guard": self.sent, "send_failures": self.send_failures, "guard_hung": self.hung,
                     "io_error": self._io_error or out.get("io_error")})
         return out
 
@@ -235,11 +270,23 @@ class GuardLink(WheelLink):
             self._io_error = self._io_error or f"the base guard is gone ({getattr(exc, 'strerror', None) or exc})"
 
     def _read_loop(self) -> None:
+        poll = alive_period(self.timeout)
         while True:
+            try:
+                ready = select.select([self._sock], [], [], poll)[0]
+            except (OSError, ValueError):  # closed under us
+                ready = [self._sock]
+            if not ready:  # the socket is empty: judge the guard's silence
+                silent = time.monotonic() - self._heard
+                if silent >= self.timeout and not self._closed and self._io_error is None:
+                    self._hung_guard(silent)
+                    return
+                continue
             try:
                 data = self._sock.recv(_MAX_MSG)
             except OSError:
                 data = b""
+            self._heard = time.monotonic()
             if not data:
                 if not self._closed:
                     code = self.proc.poll()
@@ -264,6 +311,22 @@ class GuardLink(WheelLink):
             elif kind == b"L":
                 self._io_error = body.decode("utf-8", "replace")
 
+    def _hung_guard(self, silent: float) -> None:
+        """The guard said nothing for ``silent`` s: kill it, write zero by the second path,
+        and fail the link (the runtime's failsafe stops and a new guard is started)."""
+        # said first, so the run's failsafe names this and not the socket the kill resets
+        self._io_error = self._io_error or (f"the base guard hung: nothing from it for {silent:.3f} s; "
+                                            "killed, zero written to the base directly")
+        self._kill_process()
+        done = "killed"
+        if self._write_zero is not None:
+            try:
+                self._write_zero()
+                done += ", zero written to the base directly"
+            except QbotError as exc:
+                done += f"; zero could not be written directly ({exc})"
+        self.hung = f"the base guard hung ({silent:.3f} s silent): {done}"
+
     def _guard_stopped(self, n: int, reason: str) -> None:
         self.guard_stops += n
         self._last_speeds = (0.0, 0.0)
@@ -272,13 +335,16 @@ class GuardLink(WheelLink):
             for _ in range(n):
                 callback(reason)
 
-    def _kill(self) -> None:
+    def _kill_process(self) -> None:
         if self.proc.poll() is None:
-            self.proc.kill()
+            self.proc.kill()  # SIGKILL: a stopped process dies too, and its port is released
             try:
                 self.proc.wait(timeout=2.0)
             except subprocess.TimeoutExpired:
                 pass
+
+    def _kill(self) -> None:
+        self._kill_process()
         try:
             self._sock.close()
         except OSError:
@@ -301,8 +367,13 @@ class GuardedBase(SpeedBase):
                                   "(set failsafe.guard: false to run it in-process)")
         options = inner.url_options(url)
         limits, follow = inner.settings(options)
+        link_class = inner.link_class
+
+        def write_zero() -> None:
+            link_class.write_zero(url.path, options["baud"], url.text)
+
         link = GuardLink(url.text, timeout, open_timeout=options.get("timeout", 1.0) + 10.0,
-                         where=url.text, linger=linger)
+                         where=url.text, linger=linger, write_zero=write_zero)
         return cls(link, robot_model if robot_model is not None else RobotModelSection(), clock, limits, follow)
 
 
@@ -340,7 +411,8 @@ class Guard:
         """Run until the client closes, goes away, or the link fails; returns which."""
         link, sock = self.link, self.sock
         sock.setblocking(False)
-        next_info = time.monotonic()
+        next_info = next_alive = time.monotonic()
+        alive = alive_period(self.timeout)
         while True:
             if self._terminate:
                 link.close()
@@ -356,7 +428,11 @@ class Guard:
                             guard_latched=self.latched)
                 self._send(b"I" + _json(info))
                 next_info = now + INFO_PERIOD
-            wait = min(next_info - now, 0.05)
+                next_alive = now + alive
+            elif now >= next_alive:
+                self._send(b"H")
+                next_alive = now + alive
+            wait = min(next_info - now, next_alive - now)
             if self._moving:
                 wait = min(wait, self._last + self.timeout - now)
             try:
@@ -398,6 +474,13 @@ class Guard:
                 elif math.isfinite(v_l) and math.isfinite(v_r):
                     link.set_speeds(v_l, v_r)
                     self._moving = (v_l, v_r) != (0.0, 0.0)
+                else:
+                    link.stop()
+                    self._moving = False
+            elif kind == b"B" and len(data) == 1 + _DECEL.size:
+                decel = _DECEL.unpack_from(data, 1)[0]
+                if math.isfinite(decel) and decel > 0:
+                    link.brake(decel)  # still "moving" until the client says more: its silence stops
                 else:
                     link.stop()
                     self._moving = False

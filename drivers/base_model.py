@@ -41,8 +41,14 @@ STOP and HOLD (the failsafe's modes) never follow the encoders:
   slowed by the acceleration limit), and then zero at the base's command rate until the next
   :meth:`SpeedBase.command`. Before this latch a stopped Kobuki kept being commanded the
   wheels' own (lagging) speed, read back from its encoders: it crept on for good.
-* :meth:`SpeedBase.hold` integrates the torques of u = 0 with following off: no new
-  acceleration, and a set-point that the wheels cannot drag along.
+* :meth:`SpeedBase.brake` (HOLD) brings the set-point to rest at a given deceleration, both
+  wheels scaled by one factor (the turning radius kept), and holds zero until the next
+  command. The link does the ramp itself (its writer, or the guard process's), past its
+  ``accel`` limit (a brake is not slowed by the acceleration limit either), and the model
+  decays (nu, omega) the same way, so a RUN after the HOLD integrates from the speed the
+  wheels were told, not from the one before the HOLD. Encoders are not followed meanwhile.
+* :meth:`SpeedBase.hold` (the torques of u = 0 with following off) is kept for callers of the
+  older port; the failsafe brakes.
 
 ``close()`` stops, then writes the base's shutdown bytes synchronously and closes the port.
 Non-finite torques are dropped, counted (``info()["rejected_commands"]``) and stop the
@@ -66,7 +72,7 @@ from qbot_runtime.clocks import MonotonicClock
 from qbot_runtime.config.scenario import RobotModelSection
 from qbot_runtime.device_url import DeviceURL
 from qbot_runtime.errors import DeviceInitError, DeviceIOError
-from qbot_runtime.algorithm.kinematics import force_torque_from_wheels
+from qbot_runtime.algorithm.kinematics import brake_pair, force_torque_from_wheels
 from qbot_runtime.ports import Clock, MotorBase, WheelSpeeds
 
 from .serial_link import close_serial, open_serial
@@ -169,6 +175,21 @@ class WheelSetpointModel:
             self._following = follow
         return True
 
+    def brake(self, decel: float) -> tuple[float, float]:
+        """Slow (nu, omega) at ``decel`` m/s^2 on the faster wheel since the previous call
+        (both wheels by one factor), following off; returns the wheel set-points.
+
+        The next :meth:`command` integrates from the braked speeds: they are what the link
+        was told (it brakes at the same rate), so a RUN after a HOLD does not jump back to
+        the speed before it."""
+        now = self.clock.now()
+        with self._lock:
+            dt = 0.0 if self._t_last is None else min(max(now - self._t_last, 0.0), self.limits.max_dt)
+            self._t_last = now
+            self._set_from_wheels(*brake_pair(*self._wheels(self.nu, self.omega), decel * dt))
+            self._following = False
+            return clamp_pair(*self._wheels(self.nu, self.omega), self.limits.v_max)
+
     def stop(self) -> None:
         """Zero speed now, latched: encoder readings are ignored until the next command,
         which integrates from rest."""
@@ -221,6 +242,11 @@ class RateLimiter:
         self.output = (step_toward(ol, target[0], self.max_step), step_toward(orr, target[1], self.max_step))
         return self.output
 
+    def brake(self, max_step: float) -> tuple[float, float]:
+        """One step of a brake: the faster wheel slowed by ``max_step``, both by one factor."""
+        self.output = brake_pair(*self.output, max_step)
+        return self.output
+
     def reset(self) -> None:
         self.output = (0.0, 0.0)
 
@@ -262,6 +288,12 @@ class WheelLink(abc.ABC):
     def stop(self) -> None:
         """Zero speed now, without the ramp, held until the next :meth:`set_speeds`."""
 
+    def brake(self, decel: float) -> None:
+        """Slow the wheels to rest at ``decel`` m/s^2 (the faster wheel; both by one factor,
+        past the ``accel`` ramp) and hold zero until the next :meth:`set_speeds`. A link
+        that cannot ramp by itself stops."""
+        self.stop()
+
     @abc.abstractmethod
     def info(self) -> dict:
         """What the link knows: counters, rates, base state."""
@@ -299,6 +331,7 @@ class SerialWheelLink(WheelLink):
         self._target_lock = threading.Lock()
         self._target = (0.0, 0.0)
         self._stopped = True
+        self._braking: float | None = None  #: m/s^2 while braking (HOLD), else None
         self._closing = threading.Event()
         self._closed = False
         self._close_lock = threading.Lock()
@@ -310,6 +343,7 @@ class SerialWheelLink(WheelLink):
         self.last_feedback: float | None = None  #: time.monotonic() of the newest valid frame
         self.sent = 0
         self.stops = 0
+        self.brakes = 0  #: brakes begun (HOLD)
         self.last_sent: tuple[float, float] = (0.0, 0.0)
         self._ser = open_serial(path, baud, where)
         self._reader = threading.Thread(target=self._read_loop, name=f"{where} reader", daemon=True)
@@ -343,6 +377,25 @@ class SerialWheelLink(WheelLink):
     def _shutdown_bytes(self) -> bytes:
         return b""
 
+    @classmethod
+    def zero_bytes(cls) -> bytes:
+        """One command of zero wheel speed on the wire (no instance, no handshake needed)."""
+        raise NotImplementedError
+
+    @classmethod
+    def write_zero(cls, path: str, baud: int, where: str, repeat: int = 3) -> None:
+        """The second path to the wheels: open ``path`` in this process and write zero speed
+        ``repeat`` times (a hung guard was killed and nobody owns the port). Raises
+        DeviceInitError or DeviceIOError when the port cannot be opened or written."""
+        ser = open_serial(path, baud, where)
+        try:
+            ser.write(cls.zero_bytes() * repeat)
+            ser.flush()
+        except (serial.SerialException, OSError) as exc:
+            raise DeviceIOError(f"{where}: writing zero to {path} failed: {exc}") from None
+        finally:
+            close_serial(ser)
+
     def _check_ready(self) -> str | None:
         """A reason the base is not usable after the first feedback, or None."""
         return None
@@ -364,11 +417,27 @@ class SerialWheelLink(WheelLink):
         with self._target_lock:
             self._target = (float(v_l), float(v_r))
             self._stopped = False
+            self._braking = None
+
+    def brake(self, decel: float) -> None:
+        decel = float(decel)
+        if not (math.isfinite(decel) and decel > 0):
+            self.stop()
+            return
+        with self._target_lock:
+            if self._stopped:
+                return  # zero is latched already: a brake never releases a stop
+            first = self._braking is None
+            self._target, self._braking = (0.0, 0.0), decel
+        if first:
+            self.brakes += 1
+            self._wake.set()  # the first braking step now, not at the next period
 
     def stop(self) -> None:
         with self._target_lock:
             self._target = (0.0, 0.0)
             self._stopped = True
+            self._braking = None
         self.stops += 1
         self._wake.set()  # the writer resets its ramp and sends zero at once
 
@@ -377,6 +446,7 @@ class SerialWheelLink(WheelLink):
             "device": self.where, "port": self.path, "baud": self.baud,
             "feedback_rate_hz": self.feedback_rate.rate, "send_rate_hz": self.limits.rate,
             "sent": self.sent, "last_sent": self.last_sent, "stopped": self._stopped, "stops": self.stops,
+            "braking": self._braking is not None, "brakes": self.brakes,
             "io_error": self._io_error, "v_max": self.limits.v_max, "accel": self.limits.accel,
         }
         out.update(self._extra_info())
@@ -441,10 +511,12 @@ class SerialWheelLink(WheelLink):
             if woke:
                 self._wake.clear()
             with self._target_lock:
-                target, stopped = self._target, self._stopped
+                target, stopped, braking = self._target, self._stopped, self._braking
             if stopped:
                 self.limiter.reset()  # zero at once, no ramp down, and held
                 v_l, v_r = 0.0, 0.0
+            elif braking is not None:  # HOLD: down at the brake's rate, past the accel ramp, then zero held
+                v_l, v_r = self.limiter.brake(braking / self.limits.rate)
             else:
                 v_l, v_r = self.limiter.step(target)
             try:
@@ -454,7 +526,7 @@ class SerialWheelLink(WheelLink):
             self.sent += 1
             self.last_sent = (v_l, v_r)
             now = time.monotonic()
-            if woke:  # an out-of-schedule stop: the next set-point one period from now
+            if woke:  # an out-of-schedule stop or brake: the next set-point one period from now
                 deadline = now + period
             else:
                 deadline = deadline + period if deadline + period > now else now + period
@@ -566,8 +638,16 @@ class SpeedBase(MotorBase):
         self._drive(tau_left, tau_right, self._follow)
 
     def hold(self, tau_left: float, tau_right: float) -> None:
-        """HOLD: the torques of u = 0 through the model, with encoder following off."""
+        """The torques of u = 0 through the model, with encoder following off (no new
+        acceleration: the robot keeps its speed). The failsafe's HOLD brakes instead."""
         self._drive(tau_left, tau_right, False)
+
+    def brake(self, decel: float) -> None:
+        """HOLD: to rest at ``decel`` m/s^2 and zero held, ramped by the link itself (so a
+        frozen caller does not stop the ramp), the model decaying alike; never waits."""
+        self._raise_if_failed()
+        self.model.brake(decel)
+        self.link.brake(decel)
 
     def _drive(self, tau_left, tau_right, follow: bool) -> None:
         self._raise_if_failed()

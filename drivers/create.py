@@ -160,6 +160,10 @@ class CreateLink(SerialWheelLink):
     def _speed_bytes(self, v_l: float, v_r: float) -> bytes:
         return drive_direct(v_l, v_r)
 
+    @classmethod
+    def zero_bytes(cls) -> bytes:
+        return drive_direct(0.0, 0.0)  # Drive Direct 0 0 (the OI is in Safe or Full mode already)
+
     def _shutdown_bytes(self) -> bytes:
         return bytes([PAUSE_RESUME, 0, START])
 

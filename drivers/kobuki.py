@@ -181,6 +181,10 @@ class KobukiLink(SerialWheelLink):
     def _speed_bytes(self, v_l: float, v_r: float) -> bytes:
         return packet(base_control(*speed_radius(v_l, v_r, self.wheelbase)))
 
+    @classmethod
+    def zero_bytes(cls) -> bytes:
+        return packet(base_control(0, 0))  # Base Control, speed 0: the wheels stop
+
     def _feed(self, data: bytes) -> None:
         for subs in self.parser.feed(data):
             for sid, body in subs:

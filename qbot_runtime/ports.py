@@ -114,9 +114,16 @@ class MotorBase(_Port):
         """Apply wheel torques (N m); finite, already clamped by the caller."""
 
     def hold(self, tau_left: float, tau_right: float) -> None:
-        """HOLD: apply the torques of u = 0 (no new acceleration). A speed base keeps its
+        """Apply the torques of u = 0 (no new acceleration). A speed base keeps its
         set-point off the encoders; by default the same as :meth:`command`."""
         self.command(tau_left, tau_right)
+
+    def brake(self, decel: float) -> None:
+        """HOLD: bring the wheels to rest at ``decel`` m/s^2 (the faster wheel; both slowed
+        by one factor, so the path's curvature is kept) and hold them at zero until the next
+        :meth:`command`; called every tick while the HOLD lasts. By default :meth:`stop`
+        (zero at once: never gentler than asked)."""
+        self.stop()
 
     @abc.abstractmethod
     def stop(self) -> None:

@@ -4,11 +4,12 @@ One ``qbot run`` process (robot 1 of the experiment scenario, stretched over a 2
 so it keeps driving at about 0.5 m/s) runs against ``qbot emulate``'s devices. The
 emulated Kobuki's wheels obey 50 ms late (a motor controller's lag) and brake hard, so what
 the body rolls after a STOP is what the software let it roll. One fault after another is
-injected into the emulators (the mocap stream loses the body, its tracking flag drops, it
-reports a pose outside the arena, a NaN pose, the base's feedback stops) and, in-process,
-the controller produces a NaN torque; each must bring
-a STOP whose set-points are zero on the wheels from 0.1 s on, held, with the body rolling
-under 5 cm. The operator's restart (SIGUSR1) then drives again.
+injected into the emulators (the mocap stream reports the robot driving out of the arena,
+loses the body, drops its tracking flag, jumps 30 m, reports a NaN pose, the base's feedback
+stops) and, in-process, the controller produces a NaN torque; each must bring a STOP whose
+set-points are zero on the wheels from 0.1 s on, held. A STOP straight from RUN lets the
+body roll under 5 cm; one that a HOLD (a brake at 1.5 m/s^2) came before, under 15 cm from
+the HOLD on. The operator's restart (SIGUSR1) then drives again.
 
 The guard process is tested the same way: SIGSTOP and SIGKILL of ``qbot run`` leave the
 wheels commanded zero within 0.25 s (a process thawed after a second sees the gap in its
@@ -80,11 +81,17 @@ def finish(proc) -> str:
 
 
 FAULTS = [
+    # a stream that reports the robot driving out of the arena at a speed it could have: the
+    # pose gate takes it, the geofence stops it (early in the run, near the arena's corner)
+    ("pose drives out of the arena", "geofence", lambda emu: emu.mocap_faults.__setitem__(1, ("drift", -0.5, -0.5)),
+     lambda emu: emu.mocap_faults.pop(1)),
     ("mocap stream loses the body", "mocap_timeout", lambda emu: emu.mocap_faults.__setitem__(1, "silent"),
      lambda emu: emu.mocap_faults.pop(1)),
     ("tracking lost", "mocap_timeout", lambda emu: emu.mocap_faults.__setitem__(1, "invalid"),
      lambda emu: emu.mocap_faults.pop(1)),
-    ("pose outside the arena", "geofence", lambda emu: emu.mocap_faults.__setitem__(1, (30.0, 0.0)),
+    # 30 m in one frame: no robot moves so fast; refused before the estimator (mocap_implausible,
+    # a HOLD), and with no valid pose for mocap_timeout a STOP
+    ("pose jumps 30 m", "mocap_timeout", lambda emu: emu.mocap_faults.__setitem__(1, (30.0, 0.0)),
      lambda emu: emu.mocap_faults.pop(1)),
     # the NatNet driver reads a NaN pose as an untracked body: HOLD, then STOP by the timeout
     ("NaN pose", "mocap_timeout", lambda emu: emu.mocap_faults.__setitem__(1, "nan"),
@@ -107,20 +114,27 @@ def test_every_stop_cause_zeroes_the_wheels_and_holds_them(tmp_path):
                 time.sleep(2.0)
                 marks.append((what, cause, time.monotonic()))
                 clear(emu)
-                time.sleep(0.3)  # the cause clears (fresh poses, feedback again)
+                # the cause clears (fresh poses, feedback again; a pose stream the gate refused is
+                # taken again after mocap_timeout + 0.1 s of poses that agree with each other)
+                time.sleep(1.0)
                 proc.send_signal(signal.SIGUSR1)  # the operator's restart
             wait(lambda: speed(emu) > 0.2, 30, "driving again after the last restart", proc)
         finally:
             if proc.poll() is None:
                 finish(proc)
-    stops = [(m["t"], m["cause"]) for _, _, m in open_log(log).messages(["/failsafe"])
-             if m.get("to") == "STOP"]
+    transitions = [m for _, _, m in open_log(log).messages(["/failsafe"]) if "to" in m]
+    stops = [(m["t"], m["cause"]) for m in transitions if m["to"] == "STOP"]
     assert [c for _, c in stops] == [f[1] for f in FAULTS]
     for (t_stop, cause), (what, _, t_end) in zip(stops, marks):
-        v = speed(emu, 0.1, at=t_stop)
-        rolled = emu.world.travel(1, t_stop, t_end)
-        assert v > 0.3, (what, v)  # it was driving (about 0.5 m/s, the base weaving) when the STOP came
-        assert rolled < 0.05, (what, rolled)  # < 5 cm with the 50 ms wheel lag
+        # the fault's first transition out of RUN: a STOP, or the HOLD (braking) that came before it
+        t_first = max(m["t"] for m in transitions if m["t"] <= t_stop and m["from"] == "RUN")
+        v = speed(emu, 0.1, at=t_first)
+        rolled = emu.world.travel(1, t_first, t_end)
+        assert v > 0.3, (what, v)  # it was driving (about 0.5 m/s, the base weaving) when the fault came
+        if t_first == t_stop:
+            assert rolled < 0.05, (what, rolled)  # < 5 cm with the 50 ms wheel lag
+        else:  # braked at hold_decel (1.5 m/s^2): 8 cm from 0.5 m/s, 2.5 cm of wheel lag, a tick or two
+            assert rolled < 0.15, (what, rolled)
         held = [c for c in emu.world.commands(1) if t_stop + 0.1 < c[0] < t_end]
         assert len(held) > 50 and all(c[1:] == (0.0, 0.0) for c in held), what  # zero, at the command rate
 
@@ -168,6 +182,8 @@ def test_sigstop_of_the_run_process_is_caught_by_the_guard(tmp_path):
     modes = [(m["to"], m["cause"]) for m in records if "to" in m]
     stop = modes.index(("STOP", "loop_stall"))  # (a loaded machine may add mocap_stale HOLDs around it)
     assert ("RUN", "restart") in modes[stop:]
+    # the thawed client read what its guard said meanwhile: a healthy guard is never taken for a hung one
+    assert not [m for m in records if m.get("event") == "lost"]
     from .log_checks import check_log_schemas
     assert check_log_schemas(log)["/watchdog"] >= 1  # the guard's stop, typed like the rest
 

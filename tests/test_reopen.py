@@ -60,7 +60,10 @@ def test_a_failing_device_is_lost_closed_reopened_with_backoff_and_reported():
     # three refused tries waited 0.01, 0.02, 0.04 s; the fourth came after another 0.04
     assert time.monotonic() - t0 >= 0.01 + 0.02 + 0.04 + 0.04 - 0.005
     kinds = [e[1] for e in events]
-    assert kinds == ["lost", "retry_failed", "retry_failed", "retry_failed", "reopened"]
+    # failed tries are reported at 1, 2, 4, 8, ...: the third is counted, not reported
+    assert kinds == ["lost", "retry_failed", "retry_failed", "reopened"]
+    assert events[1][2].startswith("try 1: ") and events[2][2].startswith("try 2: ")
+    assert events[3][2] == "after 4 tries"
     assert events[0][2] == "first: gone" and dev.losses == 1 and dev.reopens == 1
     dev.close()
     assert dev.device.closed

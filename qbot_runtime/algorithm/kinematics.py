@@ -73,6 +73,17 @@ def force_torque_from_wheels(tau_l: float, tau_r: float, p: RobotModelSection) -
     return lin * p.mass, ang * 2.0 * p.inertia / p.axle_length
 
 
+def brake_pair(v_l: float, v_r: float, max_step: float) -> tuple[float, float]:
+    """Wheel linear speeds (v_l, v_r) slowed by one factor so that the faster wheel loses
+    ``max_step`` (m/s), or zero when it is that slow already: braking keeps the path's
+    curvature (the failsafe's HOLD)."""
+    peak = max(abs(v_l), abs(v_r))
+    if not peak > max_step:
+        return 0.0, 0.0
+    k = (peak - max_step) / peak
+    return v_l * k, v_r * k
+
+
 def wheel_speeds(nu: float, omega: float, p: RobotModelSection) -> tuple[float, float]:
     """Differential drive: wheel angular speeds (left, right) in rad/s from (nu, omega)."""
     half = 0.5 * p.axle_length * omega

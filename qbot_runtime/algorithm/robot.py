@@ -291,13 +291,6 @@ class RobotCore:
             return max(-lim, min(lim, tl)), max(-lim, min(lim, tr)), True, False
         return tl, tr, False, False
 
-    def hold_torques(self) -> tuple[float, float]:
-        """The torques of "hold" (docs/design.md section 7): no new hand acceleration, u = 0."""
-        if self.state is None:
-            return 0.0, 0.0
-        tl, tr, _, _ = self.torques((0.0, 0.0), self.state)
-        return tl, tr
-
     def _own_reference(self, t: float):
         """Own position and the leader's as the neighbours take them from the last broadcast:
         held (``trigger.hold: zero``), or moved on with the broadcast velocities for at most

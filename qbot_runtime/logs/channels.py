@@ -12,12 +12,14 @@ channel             rate          fields
                                   [t, value], rx (decoded packets), restart, devices (lost, base
                                   feedback age, log ok): the inputs of the step and of the
                                   failsafe, exactly, so ``qbot replay`` can feed them again
-``/control``        every tick    t, mode, command [tau_l, tau_r] or null (base stopped), u,
-                                  g, fire: what went to the motors and the trigger's decision
+``/control``        every tick    t, mode, command [tau_l, tau_r] or null (base stopped, or
+                                  braked in HOLD), u, g, fire: what went to the motors and
+                                  the trigger's decision
 ``/radio/tx``       per packet    t, raw (hex), decoded
 ``/radio/rx``       per packet    t, raw (hex), decoded
 ``/failsafe``       transitions   t, from, to, cause; and device events: t, device, event
-                                  (lost, reopened, retry_failed, invalid_reading), detail, cause
+                                  (lost, reopened, retry_failed, invalid_reading,
+                                  implausible_pose), detail, cause
 ``/watchdog``       stalls        t, event, stalls (the watchdog thread stopped the base); guard
                                   stops: t, device, event "guard_stop", detail
 ``/state``          decimated     t, pose [x, y, theta], nu, omega, hand, hand_velocity

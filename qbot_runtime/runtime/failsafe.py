@@ -12,8 +12,10 @@ Modes
 ``RUN``
     normal operation: the controller's torques go to the base.
 ``HOLD``
-    no new acceleration: the caller computes the torques with ``u = 0`` (the robot keeps
-    the velocity it has and the base's own loop holds it) and sends those.
+    the wheels are braked to rest at ``hold_decel`` (1.5 m/s^2) and held at zero
+    (:meth:`MotorBase.brake`) while the cause lasts; RUN again when it clears, the set-point
+    integrating on from the braked speed. (Until round 3 a HOLD applied u = 0, which keeps
+    the velocity: a robot that lost its radio or its sensor coasted on blind for a metre.)
 ``STOP``
     the wheels are commanded to zero (:meth:`MotorBase.stop`). Absorbing: only an explicit
     operator restart leaves it, and only when nothing is wrong any more.
@@ -33,6 +35,8 @@ the base's link failed (reopening)                      STOP    ``base_lost``
 base feedback silent for ``base_timeout`` (0.5 s)       STOP    ``base_timeout``
 the trial log cannot be written (``log_error``)         HOLD    ``log_error``
 the mocap driver failed (reopening)                     HOLD    ``mocap_lost``
+``pose_rejects`` (3) implausible poses in a row         HOLD    ``mocap_implausible``
+(:mod:`~qbot_runtime.runtime.pose_gate`)
 pose older than ``mocap_stale`` (0.05 s)                HOLD    ``mocap_stale``
 newest mocap frame has tracking invalid                 HOLD    ``tracking_invalid``
 no valid pose yet since start                           HOLD    ``no_pose``
@@ -64,9 +68,9 @@ never "silent").
 
 - HOLD starts at once (the first tick a HOLD condition holds) and returns to RUN (cause
   ``cleared``) on the first tick none holds. A HOLD that lasts ``hold_timeout`` (3 s) becomes
-  a STOP (cause ``hold_timeout``): u = 0 keeps the robot's velocity, so a HOLD that never
-  clears (a sensor that does not come back, a log that cannot be written) would otherwise
-  cruise on in a straight line until the geofence. Waiting for the first pose is exempt.
+  a STOP (cause ``hold_timeout``): a HOLD that never clears (a sensor that does not come
+  back, a log that cannot be written) ends latched, for the operator to look at. Waiting for
+  the first pose is exempt.
 - "No valid pose for mocap_timeout" is measured two ways and the larger wins: the pose age
   itself, and how long the mocap has been continuously stale or invalid. So a caller whose
   ``pose_age`` counts from the newest frame, valid or not, still reaches STOP when tracking
@@ -134,6 +138,7 @@ class Cause(str, enum.Enum):
     BASE_TIMEOUT = "base_timeout"
     LOG_ERROR = "log_error"
     MOCAP_LOST = "mocap_lost"
+    MOCAP_IMPLAUSIBLE = "mocap_implausible"  #: failsafe.pose_rejects poses in a row refused by the pose gate
     MOCAP_STALE = "mocap_stale"
     TRACKING_INVALID = "tracking_invalid"
     NO_POSE = "no_pose"
@@ -153,7 +158,7 @@ class Cause(str, enum.Enum):
 
 STOP_CAUSES = frozenset({Cause.NON_FINITE, Cause.STATION_STOP, Cause.LOOP_STALL, Cause.GEOFENCE, Cause.MOCAP_TIMEOUT,
                          Cause.BASE_LOST, Cause.BASE_TIMEOUT})
-HOLD_CAUSES = frozenset({Cause.MOCAP_LOST, Cause.MOCAP_STALE, Cause.TRACKING_INVALID, Cause.NO_POSE,
+HOLD_CAUSES = frozenset({Cause.MOCAP_LOST, Cause.MOCAP_IMPLAUSIBLE, Cause.MOCAP_STALE, Cause.TRACKING_INVALID, Cause.NO_POSE,
                          Cause.SENSOR_LOST, Cause.SIGNAL_TIMEOUT, Cause.RADIO_LOST, Cause.STATION_LOST,
                          Cause.STATION_HOLD})
 #: the device kinds of Observation.lost and the cause each one's loss raises
@@ -201,6 +206,8 @@ class Observation:
         the station's HOLD command is in force.
     station_lost
         the station has not been heard for ``station_timeout`` (a started, station-run trial).
+    pose_rejects
+        implausible poses in a row the pose gate refused since the last accepted one.
     """
 
     t: float
@@ -219,6 +226,7 @@ class Observation:
     station_stop: bool = False
     station_hold: bool = False
     station_lost: bool = False
+    pose_rejects: int = 0
 
 
 @dataclass(frozen=True)
@@ -269,8 +277,8 @@ def command_for(mode: Mode, tau: tuple[float, float] | None,
     mode
         the failsafe's mode; STOP always gives None.
     tau
-        the controller's ``(tau_left, tau_right)`` (computed with ``u = 0`` in HOLD); None
-        when the controller has no state.
+        the controller's ``(tau_left, tau_right)``; None when the controller has no state
+        (and in HOLD, whose brake takes no torques).
     limit
         if given, each torque is clamped to ``[-limit, limit]`` N m.
 
@@ -383,6 +391,8 @@ class Failsafe:
         if not signal_age < cfg.signal_timeout:
             causes.append(Cause.SIGNAL_TIMEOUT)
 
+        if obs.pose_rejects >= cfg.pose_rejects:
+            causes.append(Cause.MOCAP_IMPLAUSIBLE)
         for kind in obs.lost:
             causes.append(LOST_CAUSES[kind])
         if obs.base_feedback_age is not None and not obs.base_feedback_age < cfg.base_timeout:
@@ -412,7 +422,7 @@ class Failsafe:
             new, why = Mode.STOP, stop[0]
         elif active:
             new, why = Mode.HOLD, active[0]
-            # u = 0 keeps the velocity: a HOLD that does not clear would cruise on blind
+            # a HOLD that does not clear ends latched
             if active != (Cause.NO_POSE,):
                 if self._hold_since is None:
                     self._hold_since = obs.t

@@ -42,6 +42,7 @@ class RobotNode:
         except (TypeError, ValueError):
             self._poll_takes_limit = False
         self.unsent = 0
+        self.hold_decel = core.sc.failsafe.hold_decel  #: m/s^2 of the HOLD's brake
         self.last_rx: list = []  #: (raw bytes, decoded message) of the state packets of the last sense()
         self.other_rx: list = []  #: the team layer's messages of the last sense() (station, robot statuses)
         self.stopped = False  #: the base was told to stop and has had no command since
@@ -94,24 +95,25 @@ class RobotNode:
 
     def act(self, out: TickOutput, command: tuple[float, float] | None, broadcast: bool = True,
             hold: bool = False, t: float | None = None) -> bytes | None:
-        """Command the base (None: stop it; ``hold``: the failsafe's HOLD torques) and send
-        the packet of ``out``; returns its bytes.
+        """Command the base (None: stop it; ``hold``: the failsafe's HOLD, a brake to rest at
+        ``failsafe.hold_decel``, whatever ``command`` is) and send the packet of ``out``;
+        returns its bytes.
 
         A stop is told on entering and, given the tick's time ``t``, again every
         :attr:`RESTOP` s while it lasts: the base itself holds zero (MotorBase.stop), and
         the repeat makes sure one lost stop message (a full socket to a guard) cannot leave
         the wheels at their last set-point.
         """
-        if command is None:
+        if hold:
+            self.base.brake(self.hold_decel)
+            self.stopped = False  # a STOP after the HOLD is told at once
+        elif command is None:
             if not self.stopped or (t is not None and t - self._stop_told >= self.RESTOP):
                 self.base.stop()
                 self.stopped = True
                 self._stop_told = -math.inf if t is None else t
         else:
-            if hold:
-                self.base.hold(*command)
-            else:
-                self.base.command(*command)
+            self.base.command(*command)
             self.stopped = False
         if broadcast and out.broadcast is not None:
             try:

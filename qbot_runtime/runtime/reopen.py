@@ -7,7 +7,9 @@ to it. The first :class:`~qbot_runtime.errors.DeviceIOError` a call raises marks
 device *lost*: the call returns what "nothing new" means for that port (no pose, no
 sample, no frames; a command is dropped), the broken device is closed in a background
 thread, and the same thread tries to open it again after ``backoff`` s, doubling the wait
-after every failed try up to ``backoff_max``. When a try succeeds the new device takes the
+after every failed try up to ``backoff_max`` (0.25 s by default: a device replugged within
+2 s is back before a HOLD turns into a STOP, and a failed open of a missing device costs
+next to nothing; ``retry_failed`` is reported for tries 1, 2, 4, 8, ...). When a try succeeds the new device takes the
 old one's place and calls reach it again.
 
 Every loss and every reopening is reported to ``on_event(kind, event, detail)`` (from
@@ -112,8 +114,9 @@ class Reopening:
             try:
                 dev = self._opener()
             except QbotError as exc:
-                self._event("retry_failed", f"{exc} (next try in {min(2 * wait, self.backoff_max):g} s)")
                 wait = min(2 * wait, self.backoff_max)
+                if self.tries & (self.tries - 1) == 0:  # tries 1, 2, 4, 8, ...: a long loss is not a flood of records
+                    self._event("retry_failed", f"try {self.tries}: {exc} (next try in {wait:g} s)")
                 continue
             with self._lock:
                 if self._closed.is_set():
@@ -204,6 +207,9 @@ class ReopeningBase(Reopening, MotorBase):
 
     def hold(self, tau_left: float, tau_right: float) -> None:
         self._call("hold", None, tau_left, tau_right)
+
+    def brake(self, decel: float) -> None:
+        self._call("brake", None, decel)
 
     def stop(self) -> None:
         self._call("stop", None)

@@ -17,13 +17,14 @@ absolute deadlines; each tick:
     estimation  state estimate, particle filter, fusion (15)
     trigger     leader (32), trigger (16)-(17)
     control     consensus (35), torques (5)-(7)
-    failsafe    :class:`Supervisor`: RUN / HOLD (u = 0) / STOP (base stopped)
+    failsafe    :class:`Supervisor`: RUN / HOLD (braked to rest) / STOP (base stopped)
     io          command the base, broadcast if the trigger fired (RUN only), log
 
 An independent :class:`~qbot_runtime.runtime.failsafe.Watchdog` thread stops the base if the loop
 stalls (the guard process covers a frozen or killed process). Signal readings outside the
 plausible range (``failsafe.signal_min`` / ``signal_max``) are invalid samples, dropped and
-counted before the filter sees them. A trial log that cannot be written is a failsafe cause
+counted before the filter sees them, and so are poses the robot could not have reached
+(:class:`~qbot_runtime.runtime.pose_gate.PoseGate`). A trial log that cannot be written is a failsafe cause
 (``failsafe.log_error``). SIGINT and SIGTERM end the loop (and interrupt the opening of the
 devices); closing stops the base, writes the summary, flushes and closes the log and closes
 the devices (base first). SIGUSR1 asks the failsafe to leave STOP (an operator restart;
@@ -58,6 +59,7 @@ from qbot_runtime.runtime.loop import FixedRateLoop, StageTimer, pin_cpus, statu
 from qbot_runtime.comm.mavlink_codec import MavlinkCodec, load_key
 from qbot_runtime.algorithm.pf_kernels import warm_up
 from qbot_runtime.runtime.node import RobotNode
+from qbot_runtime.runtime.pose_gate import PoseGate
 from qbot_runtime.runtime.station_link import MODE_CODES, StationLink, cause_code
 from qbot_runtime.runtime.reopen import wrap
 from qbot_runtime.algorithm.robot import RobotCore, TickInput, TickOutput
@@ -82,13 +84,16 @@ class Supervisor:
         self.last_valid = True
         self.last_reading_t: float | None = None
         self.last_t: float | None = None  #: the previous tick's time: a long gap is a stall
+        self.braking = False  #: the last decision brakes the wheels (HOLD while running)
 
     def decide(self, inp: TickInput, out: TickOutput, restart: bool = False, devices: dict | None = None,
                station=None):
         """Returns (decision, command): command None means stop the base.
 
         ``devices`` is what the runtime knows of its devices beyond the tick's inputs:
-        ``{"lost": [kinds], "base_age": s or None, "log_ok": bool}`` (None: all well).
+        ``{"lost": [kinds], "base_age": s or None, "log_ok": bool, "pose_rejects": n}`` (None:
+        all well). In HOLD the command is None too and :attr:`braking` is set: the caller
+        brakes the wheels (``MotorBase.brake``) instead of stopping them.
         ``station`` is the tick's :class:`~qbot_runtime.runtime.station_link.StationInputs` of a
         station-run robot (None: no station); before the start the command is always None.
         """
@@ -114,16 +119,16 @@ class Supervisor:
                           log_ok=dev.get("log_ok", True), tick_gap=gap, stalled=bool(dev.get("stall", False)),
                           station_stop=station is not None and station.stop,
                           station_hold=station is not None and station.hold,
-                          station_lost=station is not None and station.lost)
+                          station_lost=station is not None and station.lost,
+                          pose_rejects=int(dev.get("pose_rejects", 0)))
         dec = self.failsafe.step(obs)
+        self.braking = False
         if station is not None and not station.running:
             return dec, None  # waiting for the station's start: the wheels stay at zero
-        if dec.mode is Mode.RUN and out.has_state:
-            tau = out.tau
-        elif dec.mode is Mode.HOLD and out.has_state:
-            tau = self.core.hold_torques()
-        else:
-            tau = None
+        if dec.mode is Mode.HOLD:
+            self.braking = True
+            return dec, None
+        tau = out.tau if dec.mode is Mode.RUN and out.has_state else None
         return dec, command_for(dec.mode, tau, self.core.model.wheel_torque_max)
 
 
@@ -219,6 +224,7 @@ class RobotRuntime:
         self._guard_seen: tuple = (None, 0)  # (the opened base, its guard stops seen)
         self._watchdog_seen = 0
         self._conflicts_logged: dict[int, tuple[int, float]] = {}
+        self.pose_gate = PoseGate(self.sc)
 
     # -- opening -------------------------------------------------------------------------
     def open(self) -> "RobotRuntime":
@@ -342,6 +348,8 @@ class RobotRuntime:
             self._warn(f"the trial log cannot be written ({self.log_error}): failsafe.log_error = "
                        f"{self.sc.failsafe.log_error}")
         state = {"lost": lost, "base_age": base_age, "log_ok": self.log_error is None}
+        if self.pose_gate.in_a_row:
+            state["pose_rejects"] = self.pose_gate.in_a_row
         # the guard or the watchdog stopped the wheels by itself: this process was frozen or starved
         stalls = self.watchdog.stalls
         if self._guard_stops() or stalls > self._watchdog_seen:
@@ -399,6 +407,16 @@ class RobotRuntime:
                 self._warn(f"{ev['device']} {ev['event']}: {ev['detail']}")
 
     def _plausible(self, inp: TickInput) -> None:
+        pose = inp.pose
+        if pose is not None:
+            gate = self.pose_gate
+            inp.pose = gate.check(pose)
+            n = gate.rejected
+            if inp.pose is None and self.log is not None and (n == 1 or n % 100 == 0 or gate.in_a_row == 1):
+                self.log.write("/failsafe", inp.t, {
+                    "t": inp.t, "event": "implausible_pose", "device": "mocap", "pose": [pose.x, pose.y, pose.yaw],
+                    "last": None if gate.last is None else [gate.last.x, gate.last.y, gate.last.yaw],
+                    "count": n, "in_a_row": gate.in_a_row})
         r = inp.reading
         if r is None:
             return
@@ -446,7 +464,7 @@ class RobotRuntime:
         if dec.transition is not None and dec.transition.to_mode is Mode.RUN and dec.transition.from_mode is Mode.STOP:
             self.devices["base"].rearm()  # the operator's restart releases a guard's latch too
         # the step fired only if the last mode was RUN; a lost radio takes no packet
-        tx = self.node.act(out, command, hold=dec.mode is Mode.HOLD, t=t)
+        tx = self.node.act(out, command, hold=self.supervisor.braking, t=t)
         if link is not None:
             link.after_decide(t, dec.mode.name, dec.cause, dec.active)
             self._station_io(t, out, dec, command)
@@ -632,6 +650,7 @@ class RobotRuntime:
                     {"t": tr.t, "from": tr.from_mode.name, "to": tr.to_mode.name, "cause": str(tr.cause)}
                     for tr in fs.transitions[-50:]],
                 "device_events": self.events[-50:], "invalid_readings": self.invalid_readings,
+                "implausible_poses": self.pose_gate.rejected,
                 "id_conflicts": {} if not hasattr(self, "node") else
                 {str(k): v.as_dict() for k, v in self.node.conflicts.items()},
                 "log_error": self.log_error, "log_error_t": self.log_error_t,

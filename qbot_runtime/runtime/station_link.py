@@ -54,7 +54,7 @@ from qbot_runtime.comm.station_messages import (AckResult, Command, CommandAck, 
 CAUSE_CODES = ("non_finite", "loop_stall", "geofence", "mocap_timeout", "base_lost", "base_timeout", "log_error",
                "mocap_lost", "mocap_stale", "tracking_invalid", "no_pose", "sensor_lost", "signal_timeout",
                "radio_lost", "hold_timeout", "cleared", "restart", "start", "station_stop", "station_lost",
-               "station_hold", "not_armed", "running", "not_running", "station_silent", "late")
+               "station_hold", "not_armed", "running", "not_running", "station_silent", "late", "mocap_implausible")
 _CODE = {name: i + 1 for i, name in enumerate(CAUSE_CODES)}
 MODE_CODES = {"RUN": 0, "HOLD": 1, "STOP": 2}
 SESSIONS_KEPT = 8  #: sessions (station starts, e-stop tools) whose commands are remembered

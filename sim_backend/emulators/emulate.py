@@ -34,6 +34,7 @@ import gc
 import math
 import os
 import shutil
+import time
 from pathlib import Path
 
 import numpy as np
@@ -73,12 +74,15 @@ class Emulation:
         self.natnet_version = natnet_version
         self.mocap_rate = mocap_rate or min(self.sc.mocap.rate, 120.0)
         self.sensor_rate = sensor_rate
-        self._seqs = np.random.SeedSequence(seed).spawn(2)  # the air's stream, the world's streams
+        self._seqs = np.random.SeedSequence(seed).spawn(3)  # the air's stream, the world's, the mocap's faults
         self.world = RealtimeWorld(self.sc, self._seqs[1], physics_rate, wheel_accel=wheel_accel,
                                    wheel_delay=wheel_delay)
         #: fault injection per robot id: "silent" (no rigid body in the frames), "invalid"
-        #: (tracking-valid flag off), "nan" (a NaN pose), or (dx, dy) added to the pose
+        #: (tracking-valid flag off), "nan" (a NaN pose), (dx, dy) added to the pose, or
+        #: ("drift", vx, vy): the pose reported from where the body was when the fault began,
+        #: moving at (vx, vy) m/s whatever the body does (a spoofed or mis-calibrated stream)
         self.mocap_faults: dict[int, object] = {}
+        self._drifts: dict[int, tuple] = {}
         #: fault injection per robot id: the signal module prints this value instead of the field's
         self.signal_faults: dict[int, float] = {}
         self.devices: list = []
@@ -112,7 +116,8 @@ class Emulation:
             self.air = air
             ids = [r.id for r in sc.robots]
             self.natnet = NatNetServer(self._bodies, natnet_version=self.natnet_version,
-                                       rate_hz=self.mocap_rate, host="127.0.0.1")
+                                       rate_hz=self.mocap_rate, host="127.0.0.1",
+                                       rng=np.random.default_rng(self._seqs[2]))
             self._start(self.natnet)
             (self.out / "dev").mkdir(parents=True, exist_ok=True)
             for rid in ids:
@@ -198,8 +203,14 @@ class Emulation:
                 valid = False
             elif fault == "nan":
                 x = float("nan")
+            elif isinstance(fault, tuple) and fault[:1] == ("drift",):
+                start = self._drifts.setdefault(r.id, (time.monotonic(), x, y, yaw))
+                dt = time.monotonic() - start[0]
+                x, y, yaw = start[1] + fault[1] * dt, start[2] + fault[2] * dt, start[3]
             elif isinstance(fault, tuple):
                 x, y = x + fault[0], y + fault[1]
+            if not (isinstance(fault, tuple) and fault[:1] == ("drift",)):
+                self._drifts.pop(r.id, None)
             out.append((r.id, f"qbot{r.id}", x, y, yaw, valid))
         return out
 

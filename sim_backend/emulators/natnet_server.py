@@ -113,7 +113,11 @@ class NatNetServer:
     drop_rate : float
         Probability that a frame is not sent (needs ``rng``).
     rng : numpy.random.Generator, optional
-        Source of the frame drops.
+        Source of the frame drops and the bit flips.
+    flip_rate : float
+        Probability that a frame goes out with :attr:`flip_bits` (1) random bits of the whole
+        datagram flipped (the corruption a flaky link or a broken switch gives). Both can be
+        set while it runs.
     client_timeout : float
         A unicast client not heard from for this long gets no more frames, s.
     """
@@ -122,7 +126,7 @@ class NatNetServer:
                  host: str = "127.0.0.1", command_port: int = 0, data_port: int = 0,
                  multicast: str | None = None, up: str = "y", *, app_name: str = "Motive",
                  app_version=(3, 1, 0, 0), height: float = 0.0, drop_rate: float = 0.0, rng=None,
-                 client_timeout: float = 10.0):
+                 client_timeout: float = 10.0, flip_rate: float = 0.0):
         if not ipaddress.ip_address(host) in ipaddress.ip_network("127.0.0.0/8"):
             raise ConfigError(f"NatNetServer host must be a loopback address, not {host}")
         if multicast is not None and not ipaddress.ip_address(multicast).is_multicast:
@@ -134,8 +138,8 @@ class NatNetServer:
             raise ConfigError(f"up must be 'y' or 'z', not {up!r}")
         if not rate_hz > 0:
             raise ConfigError("rate_hz must be > 0")
-        if drop_rate and rng is None:
-            raise ConfigError("drop_rate needs a numpy.random.Generator as rng")
+        if (drop_rate or flip_rate) and rng is None:
+            raise ConfigError("drop_rate and flip_rate need a numpy.random.Generator as rng")
         self.bodies = bodies
         self.version = v
         self.rate_hz = float(rate_hz)
@@ -146,6 +150,9 @@ class NatNetServer:
         self.app_version = (tuple(int(c) for c in app_version) + (0, 0, 0, 0))[:4]
         self.height = float(height)
         self.drop_rate = float(drop_rate)
+        self.flip_rate = float(flip_rate)
+        self.flip_bits = 1  #: bits flipped in a frame that is flipped
+        self.frames_flipped = 0
         self.rng = rng
         self.client_timeout = float(client_timeout)
 
@@ -337,6 +344,12 @@ class NatNetServer:
             self.frames_dropped += 1
             return
         packet = self.frame(bodies, self.frame_number, time.monotonic() - self._t0)
+        if self.flip_rate and self.rng.random() < self.flip_rate:
+            packet = bytearray(packet)
+            for bit in self.rng.integers(8 * len(packet), size=self.flip_bits):
+                packet[bit // 8] ^= 1 << (bit % 8)
+            packet = bytes(packet)
+            self.frames_flipped += 1
         for addr in self._targets():
             try:
                 self._data.sendto(packet, addr)

@@ -18,7 +18,7 @@ import numpy as np
 
 from qbot_runtime.config.scenario import MocapSection, RobotModelSection
 from qbot_runtime.errors import PacketError
-from qbot_runtime.algorithm.kinematics import wheel_speeds
+from qbot_runtime.algorithm.kinematics import brake_pair, wheel_speeds, wheel_torques
 from qbot_runtime.ports import (Clock, Mocap, MotorBase, PoseSample, Radio, RadioCounters, RadioMeta,
                                 SignalSample, SignalSensor, WheelSpeeds)
 from qbot_runtime.algorithm.signal_model import SignalModel
@@ -109,9 +109,28 @@ class SimSignalSensor(SignalSensor):
 
 
 class SimMotorBase(MotorBase):
-    def __init__(self, body: QbotBody, model: RobotModelSection, clock: SimClock, encoders: bool = True):
+    """``dt``: the world's step, over which :meth:`brake` applies its torques (None: a brake
+    stops, as the port's default)."""
+
+    def __init__(self, body: QbotBody, model: RobotModelSection, clock: SimClock, encoders: bool = True,
+                 dt: float | None = None):
         self.body, self.model, self.clock, self.encoders = body, model, clock, encoders
+        self.dt = dt
         self.commands = 0
+        self.stopped = False
+
+    def brake(self, decel: float) -> None:
+        """The torques that slow the body's wheels by ``decel`` m/s^2 over the next step
+        (to rest, then zero: at rest zero torque keeps it there)."""
+        dt, m, body = self.dt, self.model, self.body
+        if dt is None:
+            self.stop()
+            return
+        v_l, v_r = body.wheel_linear_speeds()
+        b_l, b_r = brake_pair(v_l, v_r, decel * dt)
+        # the wheel torques whose (F, tau) of (1) take (nu, omega) there in one step: (6)-(7)
+        dnu, domega = 0.5 * ((b_l - v_l) + (b_r - v_r)), ((b_r - v_r) - (b_l - v_l)) / m.axle_length
+        body.tau_l, body.tau_r = wheel_torques(m.mass * dnu / dt, m.inertia * domega / dt, m)
         self.stopped = False
 
     def command(self, tau_left: float, tau_right: float) -> None:

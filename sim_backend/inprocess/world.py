@@ -63,7 +63,7 @@ class World:
             mocap = SimMocap(body, scenario.mocap, self.clock, gens[3 * k + 1])
             sensor = SimSignalSensor(body, scenario.source, field_model, scenario.sensor.rate,
                                      self.clock, gens[3 * k + 2])
-            base = SimMotorBase(body, scenario.robot_model, self.clock)
+            base = SimMotorBase(body, scenario.robot_model, self.clock, dt=scenario.sim.dt)
             radio = self.channel.endpoint(body, f"robot{r.id}")
             core = RobotCore(scenario, r.id, gens[3 * k])
             core_seqs.append(seqs[3 * k])
@@ -105,7 +105,7 @@ class World:
                 self.event_t[i].append(t)
             dec, command = sup.decide(inp, out)
             self.modes[i] = dec.mode
-            tx = node.act(out, command, hold=dec.mode is Mode.HOLD)
+            tx = node.act(out, command, hold=sup.braking)
             if self.loggers:
                 self.loggers[i].tick(self.k, inp, out, dec, command, False, node.last_rx, tx)
             outs.append(out)
