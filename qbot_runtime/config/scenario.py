@@ -90,7 +90,7 @@ class FailsafeConfig:
     signal_min: float | None = key(None, "readings below this are invalid samples, not filter inputs; null: derived from the field over the arena")
     signal_max: float | None = key(None, "readings above this are invalid samples, not filter inputs; null: derived from the field over the arena")
     station_timeout: float = key(1.0, "a station-run robot that has not heard the station's heartbeat for this long (s) once started: failsafe.station_lost (no station configured: off)", (seconds(60, 0.05), "must be in [0.05, 60] s"))
-    station_lost: Literal["hold", "stop"] = key("stop", "what the loss of the station's heartbeat does: 'stop' (latched: the operator's RESTART), or 'hold' (u = 0 until it is heard again, coasting; a STOP after hold_timeout)")
+    station_lost: Literal["hold", "stop"] = key("stop", "what the loss of the station's heartbeat does: 'stop' (latched: the operator's RESTART), or 'hold' (braked to rest until it is heard again; a STOP after hold_timeout)")
 
     def validate(self):
         if not self.mocap_stale < self.mocap_timeout:

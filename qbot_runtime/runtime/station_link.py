@@ -16,7 +16,7 @@ Phases (``QBOT_PHASE`` of the dialect)
 ``starting``  motors at zero until the first tick whose wall-clock time reaches the start
               time; then ``running``. STOP, DISARM, or silence -> ``waiting``.
 ``running``   the core runs and the failsafe decides (RUN / HOLD / STOP). HOLD -> the
-              failsafe's ``station_hold`` (u = 0) until RESTART; STOP -> ``station_stop``,
+              failsafe's ``station_hold`` (braked to rest) until RESTART; STOP -> ``station_stop``,
               latched; RESTART -> clears the hold and asks the failsafe to leave STOP (refused
               while a cause remains). Silence for ``station_timeout`` -> ``station_lost``
               (``failsafe.station_lost``: hold or stop), cleared by the next heartbeat.
