@@ -132,7 +132,7 @@ class GuardLink(WheelLink):
                  linger: float = 0.5, python: str = sys.executable, write_zero=None):
         if not (math.isfinite(timeout) and timeout > 0):
             raise DeviceInitError(f"{url}: the guard's timeout {timeout!r} must be > 0")
-        self.url, self.timeout = url, float(timeout)
+        self.url, self.timeout, self.linger = url, float(timeout), float(linger)
         self.where = where or url
         self._io_error: str | None = None
         self._info: dict = {}
@@ -245,9 +245,14 @@ class GuardLink(WheelLink):
             except OSError:
                 pass
         try:
-            self.proc.wait(timeout=3.0)
-        except subprocess.TimeoutExpired:
-            self._kill()
+            self.proc.wait(timeout=self.linger + 1.0)  # its close (or its linger on end-of-file) and exit
+        except subprocess.TimeoutExpired:  # a guard that hangs while closing must not leave the wheels going
+            self._kill_process()
+            if self._write_zero is not None:
+                try:
+                    self._write_zero()
+                except QbotError:
+                    pass
         reader = getattr(self, "_reader", None)
         if reader is not None and reader is not threading.current_thread():
             reader.join(timeout=1.0)

@@ -23,6 +23,7 @@ import time
 import pytest
 
 from qbot_runtime.logs.log_reader import open_log
+from qbot_runtime.tools.replay import replay
 from sim_backend.emulators.emulate import Emulation
 
 from .log_checks import check_log_schemas
@@ -174,3 +175,5 @@ def test_bit_flipped_mocap_frames_never_reach_the_estimator(tmp_path):
     assert worst < 2.0, worst  # a Qbot tops out at 0.7 m/s
     assert travelled > 1.0  # it drove on, on the good frames
     check_log_schemas(log)
+    res = replay(log)  # the gate's decisions are in the log: a replay takes the same ones
+    assert res.identical and res.compared > 1000, res.as_dict()

@@ -195,7 +195,9 @@ def test_a_hung_guard_is_killed_and_zero_written_by_the_second_path():
                 time.sleep(0.001)
             seen = time.monotonic() - t0
             assert 0.19 < seen < 0.45 and "the base guard hung" in base.link.io_error
-            time.sleep(0.05)
+            deadline = time.monotonic() + 0.3  # the emulator reads what this process wrote
+            while wheels.commanded() != (0.0, 0.0) and time.monotonic() < deadline:
+                time.sleep(0.01)
             assert wheels.commanded() == (0.0, 0.0)  # written on the port by this process
             assert base.link.proc.poll() is not None  # the hung guard was killed
             assert "zero written to the base directly" in base.info()["guard_hung"]
@@ -205,3 +207,31 @@ def test_a_hung_guard_is_killed_and_zero_written_by_the_second_path():
             except ProcessLookupError:
                 pass
             base.close()
+
+
+def test_a_guard_that_hangs_while_closing_is_killed_and_the_wheels_told_zero():
+    wheels = LaggingWheels(delay=0.0)
+    with KobukiEmulator(wheels.set, wheels.get) as emu:
+        base = GuardedBase.from_url(parse_url(f"kobuki://{emu.port}?v_max=0.5"), MODEL, timeout=0.2, linger=0.2)
+        pid = base.link.proc.pid
+        end = time.monotonic() + 1.0
+        while time.monotonic() < end:
+            base.command(0.05, 0.05)
+            time.sleep(0.001)
+        assert min(wheels.commanded()) > 0.3
+        os.kill(pid, signal.SIGSTOP)  # it hangs just as the run closes (its shutdown path)
+        t0 = time.monotonic()
+        try:
+            base.link.close()  # the C never reaches a hung guard
+        finally:
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+        assert time.monotonic() - t0 < 2.0  # linger + 1 s, not the 3 s of before
+        assert base.link.proc.poll() is not None
+        deadline = time.monotonic() + 0.5  # the emulator reads what this process wrote
+        while wheels.commanded() != (0.0, 0.0) and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert wheels.commanded() == (0.0, 0.0)
+
