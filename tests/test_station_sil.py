@@ -67,16 +67,29 @@ class WheelWatch:
 
 def after_start(seconds: float, action):
     """An on_start hook of run_sil: ``action(procs)`` in a thread, ``seconds`` after the station says
-    the trial starts (the station is the last process)."""
+    the trial starts (the station is the last process). ``hook.join()`` waits for the action: run_sil
+    returns when its processes end, which may come first (the action's own process still running)."""
+    threads = []
+
     def hook(procs):
         def later():
             out = procs[-1].out
             deadline = time.monotonic() + 60
-            while time.monotonic() < deadline and "trial starts" not in out.read_text(errors="replace"):
+            while "trial starts" not in out.read_text(errors="replace"):
+                if time.monotonic() > deadline or procs[-1].proc.poll() is not None:
+                    return  # no trial: the station's exit status and output say why
                 time.sleep(0.05)
             time.sleep(seconds)
             action(procs)
-        threading.Thread(target=later, daemon=True).start()
+        threads.append(threading.Thread(target=later, daemon=True))
+        threads[-1].start()
+
+    def join(timeout: float = 60.0) -> None:
+        for t in threads:
+            t.join(timeout)
+            assert not t.is_alive(), "the action after the start did not end"
+
+    hook.join = join
     return hook
 
 
@@ -163,30 +176,48 @@ def test_the_estop_reaches_every_robot_when_a_fifth_of_the_packets_are_lost(tmp_
     watch.assert_stopped_after(sent)
 
 
+#: s from the start of the ``qbot estop`` process to the station's first copy of its STOP, at most.
+#: Measured in this test on a 2-core machine shared with other test suites: with two CPU burners
+#: 0.40-1.12 s (load 6-10), 0.79 s at load 14, and 2.12 s once at load 12-13 (the first start after
+#: an edit: its byte code compiled too). The bound is that worst with 40 % of margin; the trial
+#: (5 s, the tool started 1.5 s in) leaves the tool 3.5 s.
+#: Before issue 22 the tool took more than 2.3 s under two burners and missed the trial.
+TOOL_TO_STATION = 3.0
+
+
 def test_qbot_estop_goes_through_the_running_station(tmp_path):
     watch = WheelWatch()
     answers = {}
 
     def estop(procs):
+        answers["station_pid"] = procs[-1].proc.pid
         answers["t"] = time.time()
-        answers["run"] = subprocess.run([sys.executable, "-m", "qbot_runtime.tools.cli", "estop",
-                                         str(tmp_path / "devices" / "station.yaml")],
+        answers["run"] = subprocess.run([sys.executable, "-m", "qbot_runtime", "estop",
+                                         str(tmp_path / "devices" / "station.yaml"), "--json"],
                                         capture_output=True, text=True, timeout=30)
 
-    estop_later = after_start(2.5, estop)  # 1 s of start delay, then 1.5 s of trial
+    estop_later = after_start(2.5, estop)  # 1 s of start delay, then 1.5 s of trial; the trial lasts 5 s
 
     try:
-        procs, trial = run_sil(CONFIG / "paper_experiment.yaml", tmp_path, 4.0, overrides=FAST, on_start=estop_later,
+        procs, trial = run_sil(CONFIG / "paper_experiment.yaml", tmp_path, 5.0, overrides=FAST, on_start=estop_later,
                                emulation_hook=watch)
     finally:
         watch.close()
+    estop_later.join()  # the tool may outlive the trial: its answer, not a KeyError
+    assert [p.returncode for p in procs] == [0, 0, 0, 0], [p.out.read_text()[-2000:] for p in procs]
     run = answers["run"]
-    assert run.returncode == 0, run.stderr
+    assert run.returncode == 0, run.stdout + run.stderr
     reply = json.loads(run.stdout.strip().splitlines()[-1])
-    assert reply["via"] == "station" and reply["results"] == {"1": "done", "2": "done", "3": "done"}
+    assert reply["ok"] and reply["results"] == {"1": "done", "2": "done", "3": "done"}
+    step, = reply["steps"]  # through the station alone, verified as the station process itself
+    assert step["path"] == "station" and step["verified"] and step["pid"] == answers["station_pid"]
+    assert f"through the station (pid {answers['station_pid']}): STOP acknowledged by every robot (1, 2, 3)" \
+        in run.stderr
     sent = next(t for _, t, msg in open_log(trial / "station.mcap").messages("/station/command")
-                if msg["seq"] == reply["seq"] and msg["event"] == "sent")  # the station's first copy
-    assert answers["t"] < sent < answers["t"] + 10  # the tool's own start-up comes first
+                if msg["seq"] == step["seq"] and msg["event"] == "sent")  # the station's first copy
+    took = {"tool": step["asked_utc"] - answers["t"], "station": sent - step["asked_utc"], "total": sent - answers["t"]}
+    print(f"qbot estop: {took['tool']:.3f} s to ask the station, {took['station']:.3f} s to its first copy")
+    assert answers["t"] < step["asked_utc"] < sent < answers["t"] + TOOL_TO_STATION, took
     assert watch.fastest(sent - 0.5, sent) > 0.1  # moving before
     watch.assert_stopped_after(sent)  # and stopped, from any shell
 
@@ -200,10 +231,11 @@ def test_qbot_estop_without_a_station_speaks_over_the_radio_itself(tmp_path):
                                   text=True) for _, path in sorted(emu.robot_files.items())]
         try:
             run = subprocess.run([sys.executable, "-m", "qbot_runtime.tools.cli", "estop", str(emu.station_file),
-                                  "--timeout", "20"], capture_output=True, text=True, timeout=60)
+                                  "--timeout", "20", "--json"], capture_output=True, text=True, timeout=60)
             assert run.returncode == 0, run.stdout + run.stderr
             reply = json.loads(run.stdout.strip().splitlines()[-1])
-            assert reply["via"] == "radio" and reply["results"] == {"1": "done", "2": "done", "3": "done"}
+            assert reply["ok"] and reply["results"] == {"1": "done", "2": "done", "3": "done"}
+            assert [s["path"] for s in reply["steps"]] == ["radio"] and "no station runs" in run.stderr
         finally:
             for p in procs:
                 p.send_signal(__import__("signal").SIGINT)
@@ -231,6 +263,7 @@ def test_a_station_that_dies_mid_trial_stops_every_wheel(tmp_path):
                                on_start=kill_station_later, emulation_hook=watch)
     finally:
         watch.close()
+    kill_station_later.join()
     assert [p.returncode for p in procs[:3]] == [0, 0, 0] and procs[3].returncode == -signal.SIGKILL
     t_kill = killed["t"]
     assert watch.fastest(t_kill - 0.5, t_kill) > 0.1  # the team was moving

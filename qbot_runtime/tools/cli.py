@@ -30,10 +30,28 @@ import threading
 import time
 from pathlib import Path
 
+from typing import TYPE_CHECKING
+
 from qbot_runtime import __version__
-from qbot_runtime.config.scenario import Scenario, load_scenario
 from qbot_runtime.errors import ConfigError, QbotError
-from qbot_runtime.config.limits import check_memory
+
+if TYPE_CHECKING:
+    from qbot_runtime.config.scenario import Scenario
+
+# ``qbot estop`` must start fast (issue 22): this module imports the standard library and the
+# typed errors only; the scenario, its checks and everything else load in the command that uses them.
+
+
+def load_scenario(path, overrides=()):
+    from qbot_runtime.config.scenario import load_scenario as load
+
+    return load(path, overrides)
+
+
+def check_memory(*args, **kwargs):
+    from qbot_runtime.config.limits import check_memory as check
+
+    return check(*args, **kwargs)
 
 
 def _positive_int(text: str) -> int:
@@ -80,6 +98,15 @@ def _seconds_or_zero(text: str) -> float:
 #: where every command writes by default (``.gitignore`` covers it)
 OUT = Path("out")
 SET_HELP = "override a config key, e.g. --set particle_filter.particles=2000 (repeatable; default: none)"
+
+
+def _estop_arguments(es: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    es.add_argument("config", help="the station file")
+    es.add_argument("--timeout", type=_seconds, default=None, metavar="S",
+                    help="give up waiting for acks after S s (default: the station's command_timeout)")
+    es.add_argument("--json", action="store_true",
+                    help="print the outcome as one JSON line on stdout (the human lines go to stderr)")
+    return es
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -212,10 +239,7 @@ def _parser() -> argparse.ArgumentParser:
     lv.add_argument("--png", type=Path, required=True, metavar="PATH", help="the picture to write")
     lv.add_argument("--seconds", type=_seconds, default=3.0, metavar="S", help="how long to listen (default 3)")
 
-    es = sub.add_parser("estop", help="emergency stop of the whole team, from any shell")
-    es.add_argument("config", help="the station file")
-    es.add_argument("--timeout", type=_seconds, default=None, metavar="S",
-                    help="give up waiting for acks after S s (default: the station file's command_timeout)")
+    _estop_arguments(sub.add_parser("estop", help="emergency stop of the whole team, from any shell"))
 
     b = sub.add_parser("bench", help="benchmarks: particle filter, robot step, SIL speed, memory")
     b.add_argument("--json", type=Path, default=None, metavar="PATH", help="write the results as JSON (default: none)")
@@ -431,6 +455,7 @@ def measured_intervals(sc: Scenario, seed: int | None = None) -> list[str]:
 
 def cmd_config_keys(_args) -> int:
     from qbot_runtime.config.robot_file import RobotFile
+    from qbot_runtime.config.scenario import Scenario
     from qbot_runtime.config.schema import describe
     from qbot_runtime.config.station_file import StationFile
 
@@ -533,6 +558,9 @@ def format_faults(faults: dict) -> list[str]:
                      f"{c['dropped']} frame(s) refused, accepted only from {c['bound'] or 'nobody'}")
     if faults["invalid_readings"]:
         lines.append(f"sensor: {faults['invalid_readings']} reading(s) outside the plausible range dropped")
+    if faults.get("implausible_poses"):
+        lines.append(f"mocap: {faults['implausible_poses']} implausible pose(s) dropped before the estimator "
+                     "(a jump faster than robot_model.v_max or omega_max allows)")
     if faults["log_error"] is not None:
         after = faults.get("log_error_detected_after")
         lines.append("log: writing failed" + (f" (seen {after:.2f} s after the failed write)" if after is not None else "")
@@ -711,10 +739,9 @@ def cmd_live_view(args) -> int:
 
 
 def cmd_estop(args) -> int:
-    from qbot_runtime.config.station_file import load_station_config
-    from qbot_runtime.tools.station_app import cmd_estop as run
+    from qbot_runtime.tools.station_app import cmd_estop as run  # lean: the station file is read when needed
 
-    return run(load_station_config(args.config), timeout=args.timeout)
+    return run(args.config, timeout=args.timeout, as_json=args.json)
 
 
 def cmd_bench(args) -> int:
@@ -825,7 +852,13 @@ def cmd_devices(args) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = _parser().parse_args(argv)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["estop"]:  # the e-stop: its own small parser, not the twenty commands'
+        args = _estop_arguments(_Parser(prog="qbot estop", description="emergency stop of the whole team, "
+                                                                       "from any shell")).parse_args(argv[1:])
+        args.command = "estop"
+    else:
+        args = _parser().parse_args(argv)
     handler = {"sim": cmd_sim, "check-gains": cmd_check_gains, "config-keys": cmd_config_keys,
                "emulate": cmd_emulate, "preflight": cmd_preflight, "bench": cmd_bench,
                "sweep": cmd_sweep, "run": cmd_run, "log": cmd_log, "replay": cmd_replay,
