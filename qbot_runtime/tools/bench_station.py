@@ -11,6 +11,21 @@ reports from their logs (:func:`~qbot_runtime.tools.sil.station_metrics`):
 - ``estop_reached``: every robot stopped for it (target: every run, 20 % loss included).
 
 Each figure is given as the median and the worst over the runs, beside the target.
+
+``--estop-runs N`` (default 3, 0 to skip) then measures ``qbot estop`` from a shell, as an
+operator would use it, in N rehearsals each way (4 s trials, the tool started 1.5 s after the
+start, while the team moves):
+
+- ``station``: the station runs; the tool goes through its control socket;
+- ``radio``: the station was just killed (SIGKILL: its socket file is left behind); the tool
+  opens the station's radio itself. The robots' ``failsafe.station_timeout`` is set to 5 s
+  here, so that only the tool's STOP can stop them in the window measured.
+
+Per run: ``to_zero_ms``, from the start of the ``qbot estop`` process to the moment every base
+emulator was commanded to zero for good (the last robot's first zero set-point after its last
+moving one, on the emulated bodies), and ``first_copy_ms``, from the process start to the first
+copy of its STOP on the air (the station's or the tool's own log time). Targets: 300 ms through
+the station, 500 ms on the radio.
 """
 
 from __future__ import annotations
@@ -18,8 +33,10 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
+import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -27,35 +44,140 @@ from qbot_runtime.tools.sil import run_sil, station_metrics
 
 CONFIG = Path(__file__).resolve().parents[2] / "config" / "paper_experiment.yaml"
 TARGETS = {"start_skew_ms": 20.0, "estop_latency_max_ms": 100.0}
+ESTOP_TARGETS = {"station": 300.0, "radio": 500.0}  #: ms from the start of qbot estop to every base at zero
 OVERRIDES = ["sim.dt=0.002", "particle_filter.particles=1000"]
 
 
 def measure(runs: int = 3, losses=(0.0, 0.2), duration: float = 3.0, config: Path = CONFIG,
             progress=None) -> dict:
+    def one(tmp: Path, k: int, loss: float) -> dict:
+        t0 = time.monotonic()
+        procs, trial = run_sil(config, tmp, duration, overrides=OVERRIDES + [f"radio.loss={loss:g}"],
+                               estop_at=duration / 2, seed=k)
+        m = station_metrics(trial) or {}
+        m["returncodes"] = [p.returncode for p in procs]
+        m["wall_s"] = round(time.monotonic() - t0, 1)
+        return m
+
     cases = []
     for loss in losses:
-        results = []
-        for k in range(runs):
-            if progress is not None:
-                progress(f"loss {loss:g}: rehearsal {k + 1}/{runs}")
-            with tempfile.TemporaryDirectory(prefix="qbot-bench-station-") as tmp:
-                t0 = time.monotonic()
-                procs, trial = run_sil(config, Path(tmp), duration, overrides=OVERRIDES + [f"radio.loss={loss:g}"],
-                                       estop_at=duration / 2, seed=k)
-                m = station_metrics(trial) or {}
-                m["returncodes"] = [p.returncode for p in procs]
-                m["wall_s"] = round(time.monotonic() - t0, 1)
-            results.append(m)
+        results = _rehearse(runs, f"loss {loss:g}", progress, lambda tmp, k: one(tmp, k, loss))
         cases.append({"loss": loss, "runs": results, **_summary(results)})
     return {"config": str(config.name), "overrides": OVERRIDES, "duration": duration, "targets": TARGETS,
             "cases": cases}
 
 
+def _rehearse(runs: int, label: str, progress, one) -> list[dict]:
+    """``one(folder, k)`` for k in 0..runs-1, each in a fresh temporary folder."""
+    results = []
+    for k in range(runs):
+        if progress is not None:
+            progress(f"{label}: rehearsal {k + 1}/{runs}")
+        with tempfile.TemporaryDirectory(prefix="qbot-bench-station-") as tmp:
+            results.append(one(Path(tmp), k))
+    return results
+
+
+def _median_worst(results: list[dict], key: str) -> dict:
+    vals = [r[key] for r in results if r.get(key) is not None]
+    return {"median": statistics.median(vals) if vals else None, "max": max(vals) if vals else None}
+
+
+def estop_tool_run(tmp: Path, via: str, seed: int = 0, config: Path = CONFIG, duration: float = 4.0,
+                   at: float = 1.5) -> dict:
+    """One rehearsal in which a ``qbot estop`` process stops the moving team ``at`` s after the
+    start: through the running station (``via="station"``) or, the station just killed, on the
+    radio itself (``via="radio"``). See the module docstring for the figures."""
+    if via not in ESTOP_TARGETS:
+        raise ValueError(f"via must be one of {sorted(ESTOP_TARGETS)}")
+    seen: dict = {}
+    got: dict = {}
+
+    def act(procs):
+        station = procs[-1]
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and "trial starts" not in station.out.read_text(errors="replace"):
+            time.sleep(0.02)
+        time.sleep(1.0 + at)  # the station file's start_delay (1 s), then the trial
+        if via == "radio":
+            station.proc.kill()
+            station.proc.wait()
+        got["t0"], got["t0_utc"] = time.monotonic(), time.time()
+        got["run"] = subprocess.run([sys.executable, "-m", "qbot_runtime", "estop", str(seen["emu"].station_file),
+                                     "--json"], capture_output=True, text=True, timeout=60)
+        got["t_end"] = time.monotonic()
+
+    threads = []
+
+    def on_start(procs):
+        threads.append(threading.Thread(target=act, args=(procs,), daemon=True))
+        threads[-1].start()
+
+    overrides = OVERRIDES + (["failsafe.station_timeout=5"] if via == "radio" else [])
+    procs, trial = run_sil(config, tmp, duration, overrides=overrides, seed=seed, on_start=on_start,
+                           emulation_hook=lambda emu: seen.setdefault("emu", emu))
+    for t in threads:
+        t.join(90)
+    out = {"via": via, "returncodes": [p.returncode for p in procs]}
+    if "run" not in got:
+        return {**out, "error": "the tool did not run (the trial did not start?)"}
+    run, t0 = got["run"], got["t0"]
+    try:
+        doc = json.loads(run.stdout.strip().splitlines()[-1])
+    except (ValueError, IndexError):
+        return {**out, "error": f"no answer from the tool: {run.stderr[-300:]}"}
+    world = seen["emu"].world
+    zero = {}
+    for rid in sorted(world.bodies):
+        cmds = world.commands(rid)
+        moving = [t for t, left, right in cmds if left != 0.0 or right != 0.0]
+        last = moving[-1] if moving else None
+        z = None if last is None else next((t for t, left, right in cmds if t > last), None)
+        zero[rid] = None if z is None or last < t0 else round((z - t0) * 1000.0, 1)  # None: stopped before
+    steps = doc.get("steps", [])
+    carrier = next((s for s in steps if s.get("path") == via and s.get("sent_utc")), None)
+    causes = {}
+    from qbot_runtime.logs.log_reader import open_log
+
+    for rid in sorted(world.bodies):
+        try:
+            stops = [m.get("cause") for _, t, m in open_log(trial / f"robot{rid}.mcap").messages("/failsafe")
+                     if m.get("to") == "STOP" and t >= got["t0_utc"] - 0.1]
+        except Exception:  # noqa: BLE001 - a log a crash cut short: the figure says nothing then
+            stops = []
+        causes[rid] = stops[0] if stops else None
+    vals = list(zero.values())
+    return {**out, "ok": doc.get("ok"), "paths": [s.get("path") for s in steps], "tool_exit": run.returncode,
+            "tool_s": round(got["t_end"] - t0, 3), "to_zero_ms_per_robot": {str(k): v for k, v in zero.items()},
+            "to_zero_ms": None if None in vals else max(vals), "causes": {str(k): v for k, v in causes.items()},
+            "first_copy_ms": None if carrier is None else round((carrier["sent_utc"] - got["t0_utc"]) * 1000.0, 1)}
+
+
+def measure_estop(runs: int = 3, vias=("station", "radio"), config: Path = CONFIG, progress=None) -> dict:
+    cases = []
+    for via in vias:
+        results = _rehearse(runs, f"qbot estop via the {via}", progress,
+                            lambda tmp, k: estop_tool_run(tmp, via, seed=k, config=config))
+        ok = [r for r in results if r.get("to_zero_ms") is not None and r.get("tool_exit") == 0
+              and all(c == "station_stop" for c in r["causes"].values())]
+        cases.append({"via": via, "runs": results, "valid": len(ok), "to_zero_ms": _median_worst(ok, "to_zero_ms"),
+                      "first_copy_ms": _median_worst(ok, "first_copy_ms")})
+    return {"targets_ms": ESTOP_TARGETS, "cases": cases}
+
+
+def format_estop_table(doc: dict) -> str:
+    lines = [f"{'qbot estop via':>14} {'runs':>4} {'valid':>5} {'to every base at zero, ms (median / worst)':>43} "
+             f"{'first STOP on the air, ms':>26} {'target ms':>9}"]
+    for c in doc["cases"]:
+        lines.append(f"{c['via']:>14} {len(c['runs']):>4} {c['valid']:>5} {_pair(c['to_zero_ms']):>43} "
+                     f"{_pair(c['first_copy_ms']):>26} {doc['targets_ms'][c['via']]:>9g}")
+    lines.append("times from the start of the qbot estop process; valid: every robot stopped for its STOP "
+                 "(cause station_stop) and it exited 0")
+    return "\n".join(lines)
+
+
 def _summary(results: list[dict]) -> dict:
-    out = {}
-    for key in ("start_skew_ms", "estop_latency_max_ms"):
-        vals = [r[key] for r in results if r.get(key) is not None]
-        out[key] = {"median": statistics.median(vals) if vals else None, "max": max(vals) if vals else None}
+    out = {key: _median_worst(results, key) for key in ("start_skew_ms", "estop_latency_max_ms")}
     out["estop_reached"] = sum(bool(r.get("estop_reached")) for r in results)
     out["runs_ok"] = sum(all(c == 0 for c in r["returncodes"]) for r in results)
     return out
@@ -85,18 +207,25 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--loss", type=float, action="append", default=None, metavar="P",
                    help="an air loss to measure at, 0..1; repeat for several (default 0 and 0.2)")
     p.add_argument("--duration", type=float, default=3.0, metavar="S", help="trial length, s; the e-stop at half (default 3)")
+    p.add_argument("--estop-runs", type=int, default=3, metavar="N",
+                   help="rehearsals of qbot estop from a shell, through the station and on the radio (default 3; 0: none)")
     p.add_argument("--json", type=Path, default=None, metavar="PATH", help="write the figures as JSON (default: none)")
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
-    if args.runs < 1 or not args.duration > 0 or any(not 0 <= x < 1 for x in (args.loss or ())):
-        print("bench_station: --runs >= 1, --duration > 0, --loss in [0, 1)", file=sys.stderr)
+    if args.runs < 0 or args.estop_runs < 0 or not args.duration > 0 or any(not 0 <= x < 1 for x in (args.loss or ())):
+        print("bench_station: --runs >= 0, --estop-runs >= 0, --duration > 0, --loss in [0, 1)", file=sys.stderr)
         return 2
-    doc = measure(args.runs, tuple(args.loss) if args.loss else (0.0, 0.2), args.duration,
-                  progress=lambda s: print(f"measuring {s} ...", file=sys.stderr, flush=True))
-    print(format_table(doc))
+    say = lambda s: print(f"measuring {s} ...", file=sys.stderr, flush=True)  # noqa: E731
+    doc = {}
+    if args.runs:
+        doc = measure(args.runs, tuple(args.loss) if args.loss else (0.0, 0.2), args.duration, progress=say)
+        print(format_table(doc))
+    if args.estop_runs:
+        doc["estop_tool"] = measure_estop(args.estop_runs, progress=say)
+        print(format_estop_table(doc["estop_tool"]))
     if args.json is not None:
         args.json.write_text(json.dumps(doc, indent=2))
     return 0
