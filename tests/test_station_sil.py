@@ -177,10 +177,9 @@ def test_the_estop_reaches_every_robot_when_a_fifth_of_the_packets_are_lost(tmp_
 
 
 #: s from the start of the ``qbot estop`` process to the station's first copy of its STOP, at most.
-#: Measured in this test on a 2-core machine shared with other test suites: with two CPU burners
-#: 0.40-1.12 s (load 6-10), 0.79 s at load 14, and 2.12 s once at load 12-13 (the first start after
-#: an edit: its byte code compiled too). The bound is that worst with 40 % of margin; the trial
-#: (5 s, the tool started 1.5 s in) leaves the tool 3.5 s.
+#: Measured in this test on a 2-core machine shared with other test suites, with two CPU burners:
+#: 0.40-1.12 s at load 6-10, 0.79-2.39 s at load 11-14 (other suites' burners too). The bound is
+#: that worst with 25 % of margin; the trial (5 s, the tool started 1.5 s in) leaves the tool 3.5 s.
 #: Before issue 22 the tool took more than 2.3 s under two burners and missed the trial.
 TOOL_TO_STATION = 3.0
 
