@@ -3,17 +3,22 @@ is dropped and counted, nothing of the flood is accepted, and real neighbours st
 
 Loopback only (127.0.0.1); the flood comes from a separate process. Nothing here asserts a
 time: that the loop keeps its rate under a flood is shown by
-``python -m qbot_runtime.tools.bench_loop --flood forged|random``.
+``python -m qbot_runtime.tools.bench_loop --flood forged|random``. The flood is started and
+stopped by the loop's ticks, not by the clock: on a loaded machine the loop can start seconds
+after the flooder is ready (the full collection of ``quiet_gc`` over a big test process), and a
+flood timed from "ready" could then be over before the loop read anything fresh (issue 22).
 """
 
 from __future__ import annotations
 
+import bisect
 import dataclasses
 import hashlib
 import json
 import socket
 import subprocess
 import sys
+import threading
 import time
 
 import pytest
@@ -109,13 +114,13 @@ def test_from_a_radio_without_a_limit_the_frames_beyond_the_budget_are_dropped_a
 
 # -- the real runtime on the emulators, flooded from another process ---------------------------
 FLOODER = r"""
-import json, socket, sys, time
+import json, socket, sys, threading, time
 import numpy as np
 from qbot_runtime.comm.mavlink_codec import MavlinkCodec
 from qbot_runtime.comm.packets import StateMessage
 
-port, peer_port, key, seconds, x, y = int(sys.argv[1]), int(sys.argv[2]), bytes.fromhex(sys.argv[3]), \
-    float(sys.argv[4]), float(sys.argv[5]), float(sys.argv[6])
+port, peer_port, key, x, y = int(sys.argv[1]), int(sys.argv[2]), bytes.fromhex(sys.argv[3]), \
+    float(sys.argv[4]), float(sys.argv[5])
 rng = np.random.default_rng(2024)
 wrong = rng.bytes(32)
 forgers = {i: MavlinkCodec(i, key=wrong) for i in (2, 3)}
@@ -135,12 +140,23 @@ def bound(p):
 legit, flood = bound(peer_port), bound(peer_port)  # the flood spoofs robot 2's own address
 codec = MavlinkCodec(2, key=key)
 dest = ("127.0.0.1", port)
+stop = threading.Event()
+
+def commands():  # "stop" (or the test's end: EOF) ends the flood
+    for line in sys.stdin:
+        if line.strip() == "stop":
+            break
+    stop.set()
+
 print("ready", flush=True)
+if sys.stdin.readline().strip() != "go":
+    sys.exit(0)
+threading.Thread(target=commands, daemon=True).start()
 sent = legit_sent = 0
 t0 = time.monotonic()
 i = 0
 batch = 0
-while time.monotonic() < t0 + seconds:  # one real frame of robot 2 among every 48 datagrams
+while not stop.is_set():  # one real frame of robot 2 among every 48 datagrams
     legit.sendto(codec.encode(StateMessage(2, 0.0, (x, y), (0.0, 0.0), (2.0, 2.0), legit_sent & 255,
                                            legit_sent & 255)), dest)
     legit_sent += 1
@@ -153,8 +169,15 @@ while time.monotonic() < t0 + seconds:  # one real frame of robot 2 among every 
         ahead = t0 + batch * 0.0004 - time.monotonic()  # without taking a whole core of the two
         if ahead > 0:
             time.sleep(ahead)
-print(json.dumps({"sent": sent, "legit_sent": legit_sent}), flush=True)
+print(json.dumps({"sent": sent, "legit_sent": legit_sent, "seconds": time.monotonic() - t0}), flush=True)
 """
+#: the flood's schedule in the loop's ticks (500 Hz here): it starts once the loop runs, lasts
+#: FLOOD_TICKS, and the loop goes on for DRAIN_TICKS after the flooder stopped, to read what
+#: the kernel still holds (78 datagrams at 4 a tick: 20 ticks) and with it the kernel's last
+#: drop count
+WARMUP_TICKS, FLOOD_TICKS, DRAIN_TICKS = 50, 1000, 100
+#: the controller gives up (and the test fails) if a step takes longer than this, s
+STEP_TIMEOUT = 120.0
 
 
 @pytest.fixture
@@ -193,6 +216,20 @@ def emulation(tmp_path):
                 proc.wait()
 
 
+def _mocap_gaps(frames, transitions) -> list[dict]:
+    """For each HOLD, the mocap frames around it: how long the robot's driver went without one
+    (``received``) and how long the emulated mocap server went without sending (``sent``), s."""
+    frames = sorted(frames)
+    out = []
+    for tr in transitions:
+        i = bisect.bisect_left(frames, (tr.t,))
+        if 0 < i < len(frames):
+            (r1, s1), (r2, s2) = frames[i - 1], frames[i]
+            out.append({"cause": str(tr.cause), "pose_age": round(tr.t - r1, 4), "received": round(r2 - r1, 4),
+                        "sent": round(s2 - s1, 4)})
+    return out
+
+
 def test_the_runtime_keeps_running_under_a_flood_and_accepts_none_of_it(emulation, tmp_path):
     port, peer_port = free_port(), free_port()
     rc = load_robot_config(emulation / "robot1.yaml")
@@ -213,24 +250,79 @@ def test_the_runtime_keeps_running_under_a_flood_and_accepts_none_of_it(emulatio
             return msg
 
         rt.codec.decode = recording  # what the node took, frame by frame
-        flooder = subprocess.Popen([sys.executable, "-c", FLOODER, str(port), str(peer_port), key.hex(), "2.0",
+        ticks = [0]
+        tick = rt.tick
+
+        def counting(k, deadline):
+            ticks[0] += 1
+            return tick(k, deadline)
+
+        rt.tick = counting  # the loop is built in run(), from this attribute
+        # (received, server time) of every mocap frame, so that a HOLD says where the gap was:
+        # at the emulated mocap server or in this process (the NatNet driver's internals: if they
+        # change, the failure message only goes without it)
+        frames: list = []
+        mocap = getattr(rt.devices["mocap"], "_dev", rt.devices["mocap"])
+        on_frame, now = getattr(mocap, "_on_frame", None), getattr(mocap, "_now", None)
+        if on_frame is not None and now is not None:
+            def recording_frames(frame):
+                frames.append((now(), frame.timestamp))
+                return on_frame(frame)
+
+            mocap._on_frame = recording_frames
+        flooder = subprocess.Popen([sys.executable, "-c", FLOODER, str(port), str(peer_port), key.hex(),
                                     repr(r2.position[0]), repr(r2.position[1])],
-                                   stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                                   stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        schedule: dict = {}
+
+        def wait_ticks(n):
+            end = time.monotonic() + STEP_TIMEOUT
+            while ticks[0] < n:
+                if time.monotonic() > end or rt.stop_event.is_set():
+                    raise TimeoutError(f"the loop did not reach tick {n} (at {ticks[0]})")
+                time.sleep(0.005)
+
+        def control():  # go, FLOOD_TICKS of flood, stop, DRAIN_TICKS, end of the loop
+            try:
+                wait_ticks(WARMUP_TICKS)
+                schedule["go"] = ticks[0]
+                flooder.stdin.write("go\n")
+                flooder.stdin.flush()
+                wait_ticks(schedule["go"] + FLOOD_TICKS)
+                flooder.stdin.write("stop\n")
+                flooder.stdin.flush()
+                schedule["report"] = flooder.stdout.readline()  # written once the flood has ended
+                schedule["stopped"] = ticks[0]
+                wait_ticks(schedule["stopped"] + DRAIN_TICKS)
+            except BaseException as exc:  # noqa: BLE001 - reported by the test below
+                schedule["error"] = repr(exc)
+            finally:
+                rt.stop_event.set()
+
+        guard = threading.Timer(4 * STEP_TIMEOUT, rt.stop_event.set)  # whatever happens, the loop ends
         try:
             assert flooder.stdout.readline().strip() == "ready", flooder.stderr.read()
-            rt.run(duration=2.5)
-            out, err = flooder.communicate(timeout=30)
+            controller = threading.Thread(target=control, daemon=True)
+            controller.start()
+            guard.start()
+            rt.run(duration=None)
+            controller.join(timeout=STEP_TIMEOUT)
+            _out, err = flooder.communicate(timeout=30)
         finally:
+            guard.cancel()
+            rt.stop_event.set()  # the controller's waits end with it
             if flooder.poll() is None:
                 flooder.kill()
         radio = rt.devices["radio"]
         kernel_drops = radio.kernel_drops
         node, codec, st = rt.node, rt.codec, rt.stats
-    sent = json.loads(out.strip().splitlines()[-1])
+    assert "error" not in schedule and schedule.get("report"), (schedule, err)
+    sent = json.loads(schedule["report"])
     c = codec.counters
     assert st.ticks > 0 and sent["sent"] > 10 * st.ticks  # the flood was far more than the loop could read
     # it completed and stayed in RUN throughout
-    assert rt.mode is Mode.RUN and rt.supervisor.failsafe.transition_count == 0, rt.supervisor.failsafe.transitions
+    assert rt.mode is Mode.RUN and rt.supervisor.failsafe.transition_count == 0, \
+        (rt.supervisor.failsafe.transitions, _mocap_gaps(frames, rt.supervisor.failsafe.transitions))
     # the flood reached the decoder and none of it was taken
     assert c.bad_signature > 0 and c.malformed > 0
     assert 0 < c.accepted == len(accepted) <= sent["legit_sent"] and c.unsigned_accepted == 0
@@ -239,5 +331,10 @@ def test_the_runtime_keeps_running_under_a_flood_and_accepts_none_of_it(emulatio
     # a bounded amount of work a tick, and every datagram beyond it dropped and counted
     decoded = c.accepted + c.dropped
     assert node.rx_budget == (3 - 1) + 2 and decoded <= st.ticks * node.rx_budget
-    # (the flood ended half a second before the loop, so the kernel's count came with the last frames)
-    assert kernel_drops + node.rx_over_budget + decoded >= 0.95 * sent["sent"]
+    # every datagram of the flooder was read or dropped by the kernel, and counted. The flood ended
+    # DRAIN_TICKS before the loop, so the kernel's count came with the last frames; what it cannot
+    # count are the drops after the last datagram it queued, while the loop was stalled as the
+    # flood ended: 0.0-0.8 % measured (0.8 % with both cores busy), so 5 % is the margin
+    total = sent["sent"] + sent["legit_sent"]
+    assert node.rx_over_budget == 0 and decoded == radio.counters.received
+    assert 0.95 * total <= kernel_drops + radio.counters.received <= total
