@@ -226,3 +226,12 @@ def test_a_station_key_equal_to_the_team_key_is_refused_on_both_sides(station_fi
                                         .replace("station: {key_file: team.key}", "station: {}"))
     with pytest.raises(ConfigError, match="station.key_file"):  # no station key at all: a clear error
         load_robot_config(folder / "robot2.yaml")
+
+
+def test_web_origin_without_web_is_one_line_and_exit_2(station_files, capsys):  # noqa: F811
+    from qbot_runtime.tools.cli import main
+
+    cfg, _ = station_files
+    assert main(["station", str(cfg.path), "--web-origin", "https://app.foxglove.dev"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--web-origin needs --web" in err[0]

@@ -231,6 +231,9 @@ def _parser() -> argparse.ArgumentParser:
     st.add_argument("--estop-at", type=_seconds, default=None, metavar="S", help="with --start: e-stop all S s after the start (default: none)")
     st.add_argument("--web", type=int, default=None, metavar="PORT",
                     help="serve the live view (Foxglove WebSocket protocol) on 127.0.0.1:PORT; 0 = any free port (default: off)")
+    st.add_argument("--web-origin", dest="web_origins", action="append", default=[], metavar="ORIGIN",
+                    help="with --web: a browser origin that may connect besides none and same-origin, "
+                         "e.g. https://app.foxglove.dev (repeatable; default: none)")
     st.add_argument("--log", type=Path, default=None, metavar="PATH",
                     help="the station's MCAP log (default: <log_dir>/station-<UTC time>.mcap)")
 
@@ -720,7 +723,10 @@ def cmd_station(args) -> int:
     cfg = load_station_config(args.config)
     if (args.estop_at is not None) and not args.start:
         raise ConfigError("--estop-at needs --start (an unattended trial)")
-    return run(cfg, start=args.start, duration=args.duration, estop_at=args.estop_at, web=args.web, log_path=args.log)
+    if args.web_origins and args.web is None:
+        raise ConfigError("--web-origin needs --web")
+    return run(cfg, start=args.start, duration=args.duration, estop_at=args.estop_at, web=args.web,
+               web_origins=args.web_origins, log_path=args.log)
 
 
 def cmd_live_view(args) -> int:

@@ -444,7 +444,7 @@ def _interrupt(*_):
 
 def cmd_station(cfg: StationConfig, *, start: bool = False, duration: float | None = None,
                 estop_at: float | None = None, web: int | None = None, log_path: Path | None = None,
-                out=sys.stderr) -> int:
+                out=sys.stderr, web_origins=()) -> int:
     import signal
 
     previous = {}
@@ -454,13 +454,13 @@ def cmd_station(cfg: StationConfig, *, start: bool = False, duration: float | No
         except (ValueError, OSError):  # not the main thread
             pass
     try:
-        return _station(cfg, start, duration, estop_at, web, log_path, out)
+        return _station(cfg, start, duration, estop_at, web, log_path, out, web_origins)
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
 
 
-def _station(cfg, start, duration, estop_at, web, log_path, out) -> int:
+def _station(cfg, start, duration, estop_at, web, log_path, out, web_origins=()) -> int:
     from qbot_runtime.tools.station import Station, station_codec
 
     log_path = Path(log_path) if log_path else station_log_path(cfg)
@@ -476,7 +476,7 @@ def _station(cfg, start, duration, estop_at, web, log_path, out) -> int:
         if web is not None:
             from qbot_runtime.tools.live_view import LiveView
 
-            view = LiveView(cfg, port=web)
+            view = LiveView(cfg, port=web, origins=web_origins)
         station = Station(cfg, radio, codec, log=log, on_message=None if view is None else view.on_message)
         if view is not None:
             view.attach(station)
