@@ -38,6 +38,12 @@ def lab(tmp_path, base="kobuki", extra=()):
                      overrides=SLOW + list(extra), wheel_delay=0.05, wheel_accel=20.0)
 
 
+#: the HOLD test isolates the causes it injects: on a machine whose both cores are busy, the
+#: robot's own process can go 55-130 ms without reading a pose (measured), a mocap_stale HOLD
+#: of its own that would come first (the stale rule is tested on the bodies elsewhere)
+NOT_STALE = ["failsafe.mocap_stale=0.3"]
+
+
 def transitions(log):
     return [m for _, _, m in open_log(log).messages(["/failsafe"]) if "to" in m]
 
@@ -108,7 +114,7 @@ HOLDS = [("radio unplugged", "radio_lost", *_unplug("radio")),
 
 def test_every_hold_cause_brakes_to_rest_and_a_device_back_within_2_s_clears_it(tmp_path):
     log = tmp_path / "r1.mcap"
-    with lab(tmp_path) as emu:
+    with lab(tmp_path, extra=NOT_STALE) as emu:
         proc = start_robot(emu, log)
         marks = []
         try:

@@ -263,7 +263,8 @@ def test_a_station_that_dies_mid_trial_stops_every_wheel(tmp_path):
     finally:
         watch.close()
     kill_station_later.join()
-    assert [p.returncode for p in procs[:3]] == [0, 0, 0] and procs[3].returncode == -signal.SIGKILL
+    assert [p.returncode for p in procs[:3]] == [0, 0, 0] and procs[3].returncode == -signal.SIGKILL, \
+        [(p.returncode, p.out.read_text(errors="replace")[-2000:]) for p in procs]
     t_kill = killed["t"]
     assert watch.fastest(t_kill - 0.5, t_kill) > 0.1  # the team was moving
     for rid in (1, 2, 3):
