@@ -14,7 +14,10 @@ kind (``radio``, ``mocap``, ``sensor``, ``base``), imports the driver module on 
 (the way python-can resolves ``can.Bus(interface=...)`` and pyserial
 ``serial_for_url``), and calls the driver's ``from_url(url, **context)``. Other packages
 can add schemes through the entry-point group ``qbot_runtime.devices`` with names
-``KIND.SCHEME`` and values ``"module:Class"``.
+``KIND.SCHEME`` and values ``"module:Class"``. A scheme of :data:`SCHEMES` is always its
+built-in driver (an entry point of the same name is not used), so the installed packages'
+metadata is read only for a scheme that is not built in: that scan (``importlib.metadata``,
+tens of milliseconds) stays off the path of ``qbot estop`` and of every built-in device.
 """
 
 from __future__ import annotations
@@ -111,13 +114,18 @@ def _entry_points(kind: str) -> dict[str, str]:
 
 
 def driver_class(kind: str, scheme: str):
-    """The driver class registered for ``scheme`` under the port ``kind``."""
+    """The driver class registered for ``scheme`` under the port ``kind``: the built-in one
+    of :data:`SCHEMES`, else the entry point ``KIND.SCHEME`` of an installed package."""
     if kind not in SCHEMES:
         raise ConfigError(f"unknown device kind {kind!r} (known: {', '.join(SCHEMES)})")
-    table = {**SCHEMES[kind], **_entry_points(kind)}
-    if scheme not in table:
-        raise ConfigError(f"unknown {kind} URL scheme {scheme!r} (known: {', '.join(sorted(table))})")
-    module, _, attr = table[scheme].partition(":")
+    target = SCHEMES[kind].get(scheme)
+    if target is None:  # not built in: only now ask the installed packages
+        added = _entry_points(kind)
+        target = added.get(scheme)
+        if target is None:
+            known = sorted({*SCHEMES[kind], *added})
+            raise ConfigError(f"unknown {kind} URL scheme {scheme!r} (known: {', '.join(known)})")
+    module, _, attr = target.partition(":")
     try:
         return getattr(importlib.import_module(module), attr)
     except (ImportError, AttributeError) as exc:

@@ -553,6 +553,74 @@ def test_generated_once_into_a_hashed_directory(tmp_path):
     assert "DO NOT EDIT" in (entry / "qbot.py").read_text()
 
 
+def test_the_compiled_copy_is_loaded_without_compiling_and_a_damaged_one_is_rewritten(tmp_path, monkeypatch):
+    from qbot_runtime.comm import mavlink_codec
+    from qbot_runtime.comm.station_messages import Command, StationCommand
+
+    mod = load_dialect(cache_dir=tmp_path)
+    (entry,) = list(tmp_path.iterdir())
+    (copy,) = [p for p in entry.iterdir() if p.suffix == ".code"]
+    assert copy.name == f"qbot.{sys.implementation.cache_tag}.code"
+    assert [p.name for p in entry.iterdir() if p.name.startswith(".")] == []  # no temporary file left
+
+    def frames(dialect):
+        wall = Wall()
+        codec = MavlinkCodec(250, key=KEY, clock=wall, component_id=2, station_id=250, team=[1, 2, 3],
+                             dialect=dialect)
+        return [codec.encode(StationCommand(250, 77, 1, Command.STOP)),
+                codec.encode(StationCommand(250, 77, 2, Command.STOP, targets=frozenset({2})))]
+
+    compiled = []
+    real_compile = compile
+
+    def counting(*args, **kwargs):
+        compiled.append(args[1])
+        return real_compile(*args, **kwargs)
+
+    monkeypatch.setattr(mavlink_codec, "compile", counting, raising=False)
+    mavlink_codec._load_cached.cache_clear()  # as a new process would
+    again = load_dialect(cache_dir=tmp_path)
+    assert compiled == [] and again is not mod and again.MAVLINK_MSG_ID_QBOT_STATE == MSG_ID
+    assert frames(again) == frames(mod)  # the same bytes, signatures included
+
+    data = bytearray(copy.read_bytes())
+    data[-5] ^= 0xFF  # one byte of the code changed: its digest no longer matches
+    copy.write_bytes(bytes(data))
+    mavlink_codec._load_cached.cache_clear()
+    third = load_dialect(cache_dir=tmp_path)
+    assert compiled == [str(entry / "qbot.py")] and frames(third) == frames(mod)
+    assert copy.read_bytes() != bytes(data)  # written afresh
+    mavlink_codec._load_cached.cache_clear()
+    load_dialect(cache_dir=tmp_path)
+    assert len(compiled) == 1  # and used again
+
+
+def test_the_pymavlink_version_of_the_cache_key_is_read_without_importlib_metadata(tmp_path, monkeypatch):
+    from importlib.metadata import version
+
+    from qbot_runtime.comm import mavlink_codec
+
+    assert mavlink_codec._pymavlink_version() == version("pymavlink")
+    site = tmp_path / "site"
+    (site / "qbot_fake_pkg").mkdir(parents=True)
+    (site / "qbot_fake_pkg" / "__init__.py").write_text("")
+    (site / "qbot_fake_pkg-1.2.3.dist-info").mkdir()
+    (site / "qbot_fake_pkg-1.2.3.dist-info" / "METADATA").write_text(
+        "Metadata-Version: 2.1\nName: qbot_fake_pkg\nVersion: 1.2.3\n\nVersion: 9 (the description)\n")
+    monkeypatch.syspath_prepend(str(site))
+    assert mavlink_codec._dist_info_version("qbot_fake_pkg") == "1.2.3"
+    (site / "qbot_fake_pkg-1.2.4.dist-info").mkdir()  # two installs side by side: not for this reader
+    assert mavlink_codec._dist_info_version("qbot_fake_pkg") is None
+    assert mavlink_codec._dist_info_version("qbot_no_such_pkg") is None
+    load_dialect(cache_dir=tmp_path / "cache")  # generated (pymavlink's mavgen) once, then only loaded
+    code = ("import sys; from qbot_runtime.comm.mavlink_codec import MavlinkCodec; MavlinkCodec(1);"
+            "print('importlib.metadata' in sys.modules, 'pymavlink' in sys.modules)")
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
+                         env={**os.environ, "QBOT_RUNTIME_CACHE_DIR": str(tmp_path / "cache")})
+    assert run.returncode == 0, run.stderr
+    assert run.stdout.split() == ["False", "False"]
+
+
 def test_unwritable_cache_falls_back_to_a_private_directory(tmp_path):
     blocker = tmp_path / "file"
     blocker.write_text("not a directory")

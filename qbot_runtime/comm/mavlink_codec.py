@@ -42,7 +42,12 @@ made, into a cache directory keyed by the SHA-256 of the XML and the pymavlink v
 ``$QBOT_RUNTIME_CACHE_DIR``, else ``$XDG_CACHE_HOME/qbot-runtime``, else
 ``~/.cache/qbot-runtime``. It is written to a temporary directory and renamed into place, so
 several processes may start at once; if the cache cannot be written the code is generated
-into a private temporary directory instead. Generation takes well under a second.
+into a private temporary directory instead. Generation takes well under a second. Beside the
+generated ``qbot.py`` its compiled code is kept (``qbot.<interpreter tag>.code``: this
+interpreter's magic number and the source's SHA-256, then the marshalled code), written
+whether or not Python writes ``.pyc`` files (``PYTHONDONTWRITEBYTECODE``), so a process does
+not compile the 60 kB module again (about 10 ms, on every ``qbot estop`` otherwise); a file
+that does not match is ignored and written afresh.
 
 Checks on receive, in this order
 --------------------------------
@@ -119,10 +124,12 @@ import hashlib
 import hmac
 import importlib.util
 import io
+import marshal
 import math
 import os
 import shutil
 import struct
+import sys
 import tempfile
 import time
 from dataclasses import asdict, dataclass, field
@@ -337,10 +344,48 @@ def _mavgen(xml: Path, out_dir: Path) -> Path:
 def _exec_module(py: Path, name: str) -> ModuleType:
     spec = importlib.util.spec_from_file_location(name, py)
     module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    exec(_compiled(py), module.__dict__)  # what the loader's exec_module does, from our own compiled copy
     if MSG_ID not in getattr(module, "mavlink_map", {}):
         raise ImportError(f"{py.name} has no message {MSG_ID}")
     return module
+
+
+_CODE_DIGEST = 16  #: bytes of each SHA-256 in a compiled-code file's header
+
+
+def _code_path(py: Path) -> Path:
+    return py.with_name(f"{py.stem}.{sys.implementation.cache_tag or 'python'}.code")
+
+
+def _compiled(py: Path):
+    """The code object of the generated ``py``: from its compiled copy beside it when that copy
+    is of this source and this interpreter, else compiled (and the copy written, if it can be)."""
+    source = py.read_bytes()
+    want = hashlib.sha256(importlib.util.MAGIC_NUMBER + source).digest()[:_CODE_DIGEST]
+    path = _code_path(py)
+    try:
+        data = path.read_bytes()
+    except OSError:
+        data = b""
+    head, check, body = data[:_CODE_DIGEST], data[_CODE_DIGEST:2 * _CODE_DIGEST], data[2 * _CODE_DIGEST:]
+    if head == want and hashlib.sha256(body).digest()[:_CODE_DIGEST] == check:
+        try:
+            return marshal.loads(body)
+        except (EOFError, ValueError, TypeError):
+            pass
+    code = compile(source, str(py), "exec", dont_inherit=True)
+    body = marshal.dumps(code)
+    tmp = None
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(want + hashlib.sha256(body).digest()[:_CODE_DIGEST] + body)
+        os.replace(tmp, path)  # whole or not at all: another process reads the old copy or this one
+    except OSError:  # a cache we may not write: compiled again next time
+        if tmp is not None:
+            with contextlib.suppress(OSError):
+                os.unlink(tmp)
+    return code
 
 
 def load_dialect(xml=DIALECT_XML, cache_dir=None) -> ModuleType:
@@ -368,12 +413,51 @@ def load_dialect(xml=DIALECT_XML, cache_dir=None) -> ModuleType:
 
 
 def _pymavlink_version() -> str:
+    """pymavlink's version, part of the cache key: from the ``Version`` line of the dist-info
+    installed beside the package, read without importing pymavlink or :mod:`importlib.metadata`
+    (whose import and scan of every installed package cost tens of milliseconds of a codec's
+    start-up, ``qbot estop``'s included); :mod:`importlib.metadata` when pymavlink is installed
+    some other way."""
+    found = _dist_info_version("pymavlink")
+    if found is not None:
+        return found
     from importlib.metadata import PackageNotFoundError, version
 
     try:
         return version("pymavlink")
     except PackageNotFoundError:
         return "unknown"
+
+
+def _dist_info_version(package: str) -> str | None:
+    """The version in the one ``<package>-<version>.dist-info/METADATA`` beside the installed
+    package ``package`` (found, not imported); None when there is not exactly one to read."""
+    try:
+        spec = importlib.util.find_spec(package)
+    except (ImportError, ValueError):
+        return None
+    locations = list(getattr(spec, "submodule_search_locations", None) or ())
+    if spec is None or len(locations) != 1:
+        return None
+    site = os.path.dirname(locations[0])
+    prefix = package.lower() + "-"
+    try:
+        infos = [n for n in os.listdir(site) if n.lower().startswith(prefix) and n.endswith(".dist-info")]
+    except OSError:
+        return None
+    if len(infos) != 1:
+        return None
+    try:
+        with open(os.path.join(site, infos[0], "METADATA"), encoding="utf-8") as fh:
+            for line in fh:
+                if not line.strip():
+                    break  # the end of the headers
+                name, colon, value = line.partition(":")
+                if colon and name.strip().lower() == "version":
+                    return value.strip() or None
+    except (OSError, UnicodeDecodeError):
+        return None
+    return None
 
 
 @functools.lru_cache(maxsize=8)
