@@ -28,7 +28,11 @@ hex digits for a 64-bit source, 4 for a 16-bit one) and, on 802.15.4, the RSSI i
 Opening
 -------
 The serial device is opened (a missing or busy device is a DeviceInitError), then AT queries
-AP, VR, HV, SH, SL, NP, NI, MY go out as 0x08 frames, re-sent twice if unanswered, within
+AP, VR, HV, SH, SL, NP, NI, MY go out as 0x08 frames and are awaited for ``open_timeout``. A
+module answers a local AT command in a few milliseconds, so the unanswered ones are sent again
+after the serial line's round trip (83 ms at 115200 baud, 0.45 s at 9600), and once more after
+twice that; every copy stays awaited, so a module that answers late (still starting up) opens on
+its first answer, and one lost answer costs the e-stop tens of milliseconds, not a third of
 ``open_timeout``. No answer to AP means the module did not answer at all (wrong baud rate,
 wrong API mode, transparent mode, no power): :class:`ModuleNotAnswering`, a DeviceInitError
 and a DeviceTimeout. An AP other than the URL's mode is a DeviceInitError. NP gives
@@ -335,35 +339,71 @@ class XBeeRadio(Radio):
         if count:
             self.counters.queued += 1
 
+    def _resend_after(self, frames) -> float:
+        """Seconds to wait for the answers to ``frames`` before sending the unanswered again: the
+        round trip on the serial line at this baud rate (queries out, answers back, taken as
+        twice the queries), doubled, plus 50 ms for the module and a USB adapter's latency
+        timer. 83 ms at 115200 baud for the eight queries of the open; 0.45 s at 9600."""
+        line = 3 * sum(len(f) for f in frames) * 10.0 / self.baud  # 8N1: 10 bits a byte
+        return 0.05 + 2.0 * line
+
     def _at_many(self, commands, timeout: float, attempts: int = 3) -> dict:
-        """Send AT commands (name, parameter), re-sending unanswered ones; name -> ATResponse."""
-        answers: dict = {}
-        todo = [(c.upper(), p) for c, p in commands]
+        """Send AT commands (name, parameter) and wait up to ``timeout`` for their answers;
+        name -> ATResponse. An unanswered command is sent again, at most ``attempts - 1``
+        times: first after the line's round trip (:meth:`_resend_after`), then after twice as
+        long each time. Every copy sent stays awaited until the end, so a module that answers
+        late (after a resend) is heard on its first answer."""
         deadline = time.monotonic() + timeout
-        for attempt in range(attempts):
-            waits = []
-            for name, param in todo:
+        todo = {}  # name -> parameter, in the caller's order
+        for c, p in commands:
+            todo.setdefault(c.upper(), bytes(p))
+        answered = threading.Event()  # set by the reader on every answer to one of these frames
+        answers: dict = dict.fromkeys(todo)  # name -> its first answer, None until then
+        waits = []  # (frame id, pending entry) of every copy sent
+
+        def send(names):
+            frames = []
+            for name in names:
                 fid = self._next_frame_id()
-                entry = [name, threading.Event(), None]
+                entry = [name, answered, None]
                 with self._pending_lock:
                     self._pending[fid] = entry
-                waits.append((fid, name, param, entry))
-                self._enqueue(xf.build_frame(xf.at_command(fid, name, param), self.api_mode), count=False)
-            slice_end = min(deadline, time.monotonic() + timeout / attempts) if attempt < attempts - 1 else deadline
-            for fid, name, param, entry in waits:
-                entry[1].wait(max(0.0, slice_end - time.monotonic()))
+                waits.append((fid, entry))
+                frames.append(xf.build_frame(xf.at_command(fid, name, todo[name]), self.api_mode))
+            for raw in frames:
+                self._enqueue(raw, count=False)
+            return frames
+
+        def missing():
+            for _, (name, _, resp) in waits:
+                if resp is not None and answers[name] is None:
+                    answers[name] = resp
+            return [n for n, a in answers.items() if a is None]
+
+        try:
+            wait = self._resend_after(send(list(todo)))
+            resends = max(0, int(attempts) - 1)
+            next_send = min(deadline, time.monotonic() + wait)
+            while True:
+                left = missing()
+                now = time.monotonic()
+                if not left or self._failure is not None or now >= deadline:
+                    break
+                if resends and now >= next_send:
+                    resends -= 1
+                    wait *= 2.0
+                    send(left)
+                    next_send = min(deadline, time.monotonic() + wait)
+                    continue
+                answered.clear()
+                if missing():  # an answer between the check and the clear is not lost
+                    answered.wait(max(0.0, (next_send if resends else deadline) - time.monotonic()))
+        finally:
             with self._pending_lock:
-                for fid, *_ in waits:
+                for fid, _ in waits:
                     self._pending.pop(fid, None)
-            todo = []
-            for fid, name, param, entry in waits:
-                if entry[2] is not None:
-                    answers.setdefault(name, entry[2])
-                elif name not in answers:
-                    todo.append((name, param))
-            if not todo or self._failure is not None:
-                break
-        return answers
+        missing()
+        return {n: a for n, a in answers.items() if a is not None}
 
     def _handshake(self, timeout: float) -> None:
         ans = self._at_many([(c, b"") for c in _OPEN_QUERIES], timeout)

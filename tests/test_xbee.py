@@ -511,6 +511,30 @@ def test_wrong_baud_rate_does_not_answer(lab):
     assert r.info()["address64"] == f"{A1:016X}"
 
 
+def test_a_module_slower_than_the_resends_opens_on_its_first_answers(lab):
+    """A module that answers 0.6 s late (one still starting up, a slow adapter): the queries are
+    sent again meanwhile (the first resend comes after the line's round trip, 83 ms at 115200
+    baud), and the answers to the first copies, arriving after both resends, still count."""
+    air = lab.air()
+    m = lab.module(air, (0.0, 0.0), A1, node_id="slow", response_delay=0.6)
+    r = lab.radio(m, "open_timeout=1.5")
+    info = r.info()
+    assert info["address64"] == f"{A1:016X}" and info["node_id"] == "slow" and info["api_mode"] == 2
+    assert info["max_payload_from_module"] is True and r.max_payload == 84
+    assert m.counters.at_commands == 3 * 8  # each query sent, then twice again while unanswered
+    r.send(b"after a slow open")  # and the radio works
+
+
+def test_a_slow_line_is_not_taken_for_lost_answers(lab):
+    """At 9600 baud the eight queries and their answers take about 0.17 s on the line: the first
+    resend waits for that round trip (0.45 s there), so a prompt module gets each query once."""
+    air = lab.air()
+    m = lab.module(air, (0.0, 0.0), A1, baud=9600)
+    r = lab.radio(m, "baud=9600")
+    assert r.info()["address64"] == f"{A1:016X}" and r.info()["node_id"] == "qbot1"
+    assert m.counters.at_commands == 8
+
+
 @pytest.mark.parametrize("query, message", [("mode=api3", "mode"), ("protocol=wifi", "protocol"),
                                             ("bogus=1", "unknown option"), ("baud=fast", "baud")])
 def test_bad_url_options(query, message):
