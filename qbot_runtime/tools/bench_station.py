@@ -24,14 +24,18 @@ start, while the team moves):
 Per run: ``to_zero_ms``, from the start of the ``qbot estop`` process to the moment every base
 emulator was commanded to zero for good (the last robot's first zero set-point after its last
 moving one, on the emulated bodies), and ``first_copy_ms``, from the process start to the first
-copy of its STOP on the air (the station's or the tool's own log time). Targets: 300 ms through
-the station, 500 ms on the radio.
+copy of its STOP on the air (the station's or the tool's own log time); and, to tell a slow tool
+from a busy machine, ``tool_cpu_ms``, the CPU time the tool's process used (its own rusage), and
+``load_1min``, the machine's load average as it started (the tool is a fresh Python process whose
+start-up is most of its time: under CPU contention that stretches, its CPU time does not).
+Targets: 300 ms through the station, 500 ms on the radio.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import subprocess
 import sys
@@ -102,9 +106,10 @@ def estop_tool_run(tmp: Path, via: str, seed: int = 0, config: Path = CONFIG, du
         if via == "radio":
             station.proc.kill()
             station.proc.wait()
+        got["load"] = os.getloadavg()[0]
         got["t0"], got["t0_utc"] = time.monotonic(), time.time()
-        got["run"] = subprocess.run([sys.executable, "-m", "qbot_runtime", "estop", str(seen["emu"].station_file),
-                                     "--json"], capture_output=True, text=True, timeout=60)
+        got["run"], got["cpu_s"] = _run_measured([sys.executable, "-m", "qbot_runtime", "estop",
+                                                  str(seen["emu"].station_file), "--json"], timeout=60)
         got["t_end"] = time.monotonic()
 
     threads = []
@@ -150,7 +155,27 @@ def estop_tool_run(tmp: Path, via: str, seed: int = 0, config: Path = CONFIG, du
     return {**out, "ok": doc.get("ok"), "paths": [s.get("path") for s in steps], "tool_exit": run.returncode,
             "tool_s": round(got["t_end"] - t0, 3), "to_zero_ms_per_robot": {str(k): v for k, v in zero.items()},
             "to_zero_ms": None if None in vals else max(vals), "causes": {str(k): v for k, v in causes.items()},
-            "first_copy_ms": None if carrier is None else round((carrier["sent_utc"] - got["t0_utc"]) * 1000.0, 1)}
+            "first_copy_ms": None if carrier is None else round((carrier["sent_utc"] - got["t0_utc"]) * 1000.0, 1),
+            "load_1min": round(got["load"], 2), "tool_cpu_ms": round(got["cpu_s"] * 1000.0, 1)}
+
+
+def _run_measured(cmd: list[str], timeout: float) -> tuple[subprocess.CompletedProcess, float]:
+    """Run ``cmd`` to its end (killed after ``timeout`` s); its output and the CPU seconds it used
+    (user + system, from its own rusage: what the tool costs, whatever else the machine runs)."""
+    with tempfile.TemporaryFile() as out, tempfile.TemporaryFile() as err:
+        proc = subprocess.Popen(cmd, stdout=out, stderr=err, stdin=subprocess.DEVNULL)
+        watchdog = threading.Timer(timeout, proc.kill)
+        watchdog.start()
+        try:
+            _, status, usage = os.wait4(proc.pid, 0)
+        finally:
+            watchdog.cancel()
+        proc.returncode = os.waitstatus_to_exitcode(status)
+        out.seek(0)
+        err.seek(0)
+        done = subprocess.CompletedProcess(cmd, proc.returncode, out.read().decode("utf-8", "replace"),
+                                           err.read().decode("utf-8", "replace"))
+    return done, usage.ru_utime + usage.ru_stime
 
 
 def measure_estop(runs: int = 3, vias=("station", "radio"), config: Path = CONFIG, progress=None) -> dict:
@@ -161,18 +186,23 @@ def measure_estop(runs: int = 3, vias=("station", "radio"), config: Path = CONFI
         ok = [r for r in results if r.get("to_zero_ms") is not None and r.get("tool_exit") == 0
               and all(c == "station_stop" for c in r["causes"].values())]
         cases.append({"via": via, "runs": results, "valid": len(ok), "to_zero_ms": _median_worst(ok, "to_zero_ms"),
-                      "first_copy_ms": _median_worst(ok, "first_copy_ms")})
+                      "first_copy_ms": _median_worst(ok, "first_copy_ms"), "load_1min": _median_worst(results, "load_1min"),
+                      "tool_cpu_ms": _median_worst(results, "tool_cpu_ms")})
     return {"targets_ms": ESTOP_TARGETS, "cases": cases}
 
 
 def format_estop_table(doc: dict) -> str:
     lines = [f"{'qbot estop via':>14} {'runs':>4} {'valid':>5} {'to every base at zero, ms (median / worst)':>43} "
-             f"{'first STOP on the air, ms':>26} {'target ms':>9}"]
+             f"{'first STOP on the air, ms':>26} {'target ms':>9} {'tool CPU ms':>13} {'load (1 min)':>12}"]
     for c in doc["cases"]:
+        none = {"median": None}
         lines.append(f"{c['via']:>14} {len(c['runs']):>4} {c['valid']:>5} {_pair(c['to_zero_ms']):>43} "
-                     f"{_pair(c['first_copy_ms']):>26} {doc['targets_ms'][c['via']]:>9g}")
+                     f"{_pair(c['first_copy_ms']):>26} {doc['targets_ms'][c['via']]:>9g} "
+                     f"{_pair(c.get('tool_cpu_ms') or none):>13} {_pair(c.get('load_1min') or none, '.2f'):>12}")
     lines.append("times from the start of the qbot estop process; valid: every robot stopped for its STOP "
-                 "(cause station_stop) and it exited 0")
+                 "(cause station_stop) and it exited 0; tool CPU: the process's user + system time, all runs; "
+                 f"load: the machine's 1-minute load average as the tool started ({os.cpu_count()} CPUs); "
+                 "medians / worst")
     return "\n".join(lines)
 
 
@@ -195,10 +225,10 @@ def format_table(doc: dict) -> str:
     return "\n".join(lines)
 
 
-def _pair(d: dict) -> str:
+def _pair(d: dict, spec: str = ".1f") -> str:
     if d["median"] is None:
         return "-"
-    return f"{d['median']:.1f} / {d['max']:.1f}"
+    return f"{d['median']:{spec}} / {d['max']:{spec}}"
 
 
 def _parser() -> argparse.ArgumentParser:
