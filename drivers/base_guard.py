@@ -33,9 +33,9 @@ type    direction   payload
 ``C``   to guard    close: zero, the base's shutdown bytes, release the port, exit
 ``R``   to client   JSON: the link opened (its ``info()``)
 ``E``   to client   UTF-8: the link could not be opened (the guard exits)
-``F``   to client   ``<ddd`` measured v_l, v_r (m/s) over dt (s)
+``F``   to client   ``<dddd`` measured v_l, v_r (m/s) over dt (s), and when it was sent
 ``I``   to client   JSON: the link's ``info()``, every 0.25 s
-``H``   to client   (empty) alive, every ``timeout / 4`` s at most 0.05 s
+``H``   to client   ``<d`` alive: the guard's main loop ran at this time, every ``timeout / 4`` s (at most 0.05 s)
 ``T``   to client   ``<d`` the guard stopped the wheels after this many silent seconds
 ``L``   to client   UTF-8: the serial link failed (the guard exits)
 ======  ==========  ============================================================
@@ -51,16 +51,20 @@ zero at once, keeps sending zero at the base's command rate for ``linger`` s, se
 shutdown bytes and exits. The guard runs in its own session (a Ctrl-C meant for ``qbot
 run`` does not reach it), ignores SIGINT and closes the base cleanly on SIGTERM.
 
-A guard that hangs (``SIGSTOP``, a deadlock, starved of the CPU) stops talking: the
-client's reader hears nothing from it (no ``H``, ``I`` or ``F``) for ``timeout`` s. Then it
+Times in ``H`` and ``F`` are ``time.monotonic()`` (``CLOCK_MONOTONIC``, one clock for every
+process of the machine). A guard that hangs (``SIGSTOP``, a deadlock of its main loop, starved
+of the CPU) stops saying ``H``: the client's reader judges it hung when its socket is empty and
+the newest ``H`` is ``timeout`` s old, or when a feedback ``F`` (sent by the guard's serial
+reader thread, which may outlive a wedged main loop) was sent ``timeout`` s after the newest
+``H`` before it (the socket is read in order, so a backlog never looks like silence). Then it
 kills the guard (``SIGKILL`` ends a stopped process too, and the kernel releases the port),
 opens the port itself and writes zero speed there (the driver's one zero command,
 :meth:`~drivers.base_model.SerialWheelLink.write_zero`: the second path to the wheels) and
 marks the link failed, so the run goes to STOP (``base_lost``, the event naming the hung
 guard) and the runtime's reopening starts a new guard, which holds zero until the operator's
-restart. The reader judges silence only when its socket is empty, so a client that was
-itself starved reads the messages that queued meanwhile and does not take a healthy guard
-for a hung one. If the guard process itself is killed, the base keeps its last command until
+restart. A client that was itself starved reads the messages that queued meanwhile in order
+and does not take a healthy guard for a hung one. ``close()`` watches the same way: a guard
+that hangs while the run closes is killed and zero written within ``timeout`` too. If the guard process itself is killed, the base keeps its last command until
 the control process sees the guard gone (end-of-file, a DeviceIOError on the next command)
 and the runtime's failsafe handles a lost base; a replugged port comes back the same way.
 """
@@ -88,7 +92,8 @@ from qbot_runtime.ports import Clock
 from .base_model import SpeedBase, WheelLink
 
 _SPEEDS = struct.Struct("<dd")
-_FEEDBACK = struct.Struct("<ddd")
+_FEEDBACK = struct.Struct("<dddd")
+_ALIVE = struct.Struct("<d")
 _SILENCE = struct.Struct("<d")
 _DECEL = struct.Struct("<d")
 _MAX_MSG = 65536
@@ -144,7 +149,8 @@ class GuardLink(WheelLink):
         self._last_kind = b""
         self._write_zero = write_zero
         self.hung: str | None = None  #: what was done about a guard that stopped answering
-        self._heard = time.monotonic()  #: when the guard last said anything
+        self.callback_errors = 0  #: messages whose handling raised (the reader carries on)
+        self._alive_t = time.monotonic()  #: when the guard's main loop last said it ran (its H)
         self._closed = False
         self._lock = threading.Lock()
         ours, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
@@ -190,7 +196,7 @@ class GuardLink(WheelLink):
             kind, body = data[:1], data[1:]
             if kind == b"R":
                 self._info = json.loads(body)
-                self._heard = time.monotonic()
+                self._alive_t = time.monotonic()
                 return
             if kind == b"E":
                 raise DeviceInitError(body.decode("utf-8", "replace"))
@@ -244,15 +250,24 @@ class GuardLink(WheelLink):
                 self._sock.shutdown(socket.SHUT_RDWR)
             except OSError:
                 pass
-        try:
-            self.proc.wait(timeout=self.linger + 1.0)  # its close (or its linger on end-of-file) and exit
-        except subprocess.TimeoutExpired:  # a guard that hangs while closing must not leave the wheels going
-            self._kill_process()
-            if self._write_zero is not None:
-                try:
-                    self._write_zero()
-                except QbotError:
-                    pass
+        # its close (or its linger on end-of-file) and exit; a guard that hangs while closing (no H
+        # for timeout: its reader thread still reads them) must not leave the wheels going
+        deadline = time.monotonic() + self.linger + 1.0
+        while True:
+            try:
+                self.proc.wait(timeout=0.02)
+                break
+            except subprocess.TimeoutExpired:
+                pass
+            now = time.monotonic()
+            if now >= deadline or (self._io_error is None and now - self._alive_t >= self.timeout):
+                self._kill_process()
+                if self._write_zero is not None:
+                    try:
+                        self._write_zero()
+                    except QbotError:
+                        pass
+                break
         reader = getattr(self, "_reader", None)
         if reader is not None and reader is not threading.current_thread():
             reader.join(timeout=1.0)
@@ -282,7 +297,7 @@ class GuardLink(WheelLink):
             except (OSError, ValueError):  # closed under us
                 ready = [self._sock]
             if not ready:  # the socket is empty: judge the guard's silence
-                silent = time.monotonic() - self._heard
+                silent = time.monotonic() - self._alive_t
                 if silent >= self.timeout and not self._closed and self._io_error is None:
                     self._hung_guard(silent)
                     return
@@ -291,30 +306,52 @@ class GuardLink(WheelLink):
                 data = self._sock.recv(_MAX_MSG)
             except OSError:
                 data = b""
-            self._heard = time.monotonic()
             if not data:
                 if not self._closed:
                     code = self.proc.poll()
                     self._io_error = self._io_error or f"the base guard exited (status {code})"
                 return
             kind, body = data[:1], data[1:]
-            if kind == b"F" and len(body) == _FEEDBACK.size:
-                callback = self.on_speeds
-                if callback is not None:
-                    callback(*_FEEDBACK.unpack(body))
-            elif kind == b"I":
-                try:
-                    self._info = json.loads(body)
-                except ValueError:
-                    continue
-                stalls = self._info.get("guard_stalls")
-                if isinstance(stalls, int) and stalls > self.guard_stops:  # a T lost to a full buffer
-                    self._guard_stopped(stalls - self.guard_stops, "the guard stopped the wheels (reported late)")
-            elif kind == b"T" and len(body) == _SILENCE.size:
-                silent = _SILENCE.unpack(body)[0]
-                self._guard_stopped(1, f"the guard stopped the wheels: no set-point for {silent:.3f} s")
-            elif kind == b"L":
-                self._io_error = body.decode("utf-8", "replace")
+            try:
+                if not self._message(kind, body):
+                    return
+            except Exception:  # noqa: BLE001 - a callback's bug must not end the hang and end-of-file watch
+                self.callback_errors += 1
+
+    def _message(self, kind: bytes, body: bytes) -> bool:
+        """One message from the guard; False when the reader must end (the guard judged hung)."""
+        if kind == b"H" and len(body) == _ALIVE.size:
+            self._alive_t = max(self._alive_t, _ALIVE.unpack(body)[0])
+        elif kind == b"F" and len(body) == _FEEDBACK.size:
+            v_l, v_r, dt, sent = _FEEDBACK.unpack(body)
+            silent = sent - self._alive_t  # the guard's serial reader talks, its main loop does not
+            if silent >= self.timeout and not self._closed and self._io_error is None:
+                self._hung_guard(silent)
+                return False
+            callback = self.on_speeds
+            if callback is not None:
+                callback(v_l, v_r, dt)
+        else:
+            self._control_message(kind, body)
+        return True
+
+    def _control_message(self, kind: bytes, body: bytes) -> None:
+        if kind == b"I":
+            try:
+                info = json.loads(body)
+            except ValueError:
+                return
+            if not isinstance(info, dict):
+                return
+            self._info = info
+            stalls = info.get("guard_stalls")
+            if isinstance(stalls, int) and stalls > self.guard_stops:  # a T lost to a full buffer
+                self._guard_stopped(stalls - self.guard_stops, "the guard stopped the wheels (reported late)")
+        elif kind == b"T" and len(body) == _SILENCE.size:
+            silent = _SILENCE.unpack(body)[0]
+            self._guard_stopped(1, f"the guard stopped the wheels: no set-point for {silent:.3f} s")
+        elif kind == b"L":
+            self._io_error = body.decode("utf-8", "replace")
 
     def _hung_guard(self, silent: float) -> None:
         """The guard said nothing for ``silent`` s: kill it, write zero by the second path,
@@ -407,7 +444,7 @@ class Guard:
             pass
 
     def _feedback(self, v_l: float, v_r: float, dt: float) -> None:
-        self._send(b"F" + _FEEDBACK.pack(v_l, v_r, dt))
+        self._send(b"F" + _FEEDBACK.pack(v_l, v_r, dt, time.monotonic()))
 
     def terminate(self, *_args) -> None:
         self._terminate = True
@@ -427,16 +464,15 @@ class Guard:
                 link.close()
                 return "link failed"
             now = time.monotonic()
+            if now >= next_alive:  # this loop ran: what the client's hang watch counts
+                self._send(b"H" + _ALIVE.pack(now))
+                next_alive = now + alive
             if now >= next_info:
                 info = dict(link.info())
                 info.update(guard_stalls=self.stalls, guard_dropped=self.dropped, guard_ignored=self.ignored,
                             guard_latched=self.latched)
                 self._send(b"I" + _json(info))
                 next_info = now + INFO_PERIOD
-                next_alive = now + alive
-            elif now >= next_alive:
-                self._send(b"H")
-                next_alive = now + alive
             wait = min(next_info - now, next_alive - now)
             if self._moving:
                 wait = min(wait, self._last + self.timeout - now)

@@ -503,7 +503,7 @@ class SerialWheelLink(WheelLink):
 
     def _write_loop(self) -> None:
         period = 1.0 / self.limits.rate
-        deadline = time.monotonic()
+        deadline = last_write = time.monotonic()
         while not self._closing.is_set():
             woke = self._wake.wait(max(0.0, deadline - time.monotonic()))
             if self._closing.is_set():
@@ -516,7 +516,10 @@ class SerialWheelLink(WheelLink):
                 self.limiter.reset()  # zero at once, no ramp down, and held
                 v_l, v_r = 0.0, 0.0
             elif braking is not None:  # HOLD: down at the brake's rate, past the accel ramp, then zero held
-                v_l, v_r = self.limiter.brake(braking / self.limits.rate)
+                # by the time since the last send (a writer starved for a few periods still brakes at
+                # the rate, up to three periods at once)
+                since = min(max(time.monotonic() - last_write, period), 3.0 * period)
+                v_l, v_r = self.limiter.brake(braking * since)
             else:
                 v_l, v_r = self.limiter.step(target)
             try:
@@ -525,7 +528,7 @@ class SerialWheelLink(WheelLink):
                 return
             self.sent += 1
             self.last_sent = (v_l, v_r)
-            now = time.monotonic()
+            now = last_write = time.monotonic()
             if woke:  # an out-of-schedule stop or brake: the next set-point one period from now
                 deadline = now + period
             else:

@@ -81,12 +81,20 @@ def test_the_first_pose_must_be_near_the_arena_and_a_track_of_its_own_is_taken_l
     assert gate.check(pose(0.0, -1.5, 2.0)) is None
     assert gate.check(pose(0.01, -0.9, 2.0)) is not None
     # the stream moves 2 m at once (Motive re-calibrated, the robot carried off) and stays there:
-    # refused until that track has lasted mocap_timeout + 0.1 s, then taken
+    # refused while the robot runs or holds (by then it brakes, and stops by mocap_timeout) ...
+    t = 0.01
+    while t < 1.0:
+        t += 1 / 120
+        assert gate.check(pose(t, 1.1, 2.0), stopped=False) is None
+    assert gate.reanchored == 0
+    # ... and taken only in STOP, once that track has lasted mocap_timeout + 0.1 s
+    gate = PoseGate(SC)
+    assert gate.check(pose(0.01, -0.9, 2.0)) is not None
     t = 0.01
     taken_at = None
     while t < 2.0:
         t += 1 / 120
-        if gate.check(pose(t, 1.1, 2.0)) is not None:
+        if gate.check(pose(t, 1.1, 2.0), stopped=True) is not None:
             taken_at = t
             break
     assert taken_at is not None and gate.reanchored == 1
@@ -223,15 +231,37 @@ def test_a_guard_that_hangs_while_closing_is_killed_and_the_wheels_told_zero():
         t0 = time.monotonic()
         try:
             base.link.close()  # the C never reaches a hung guard
+            closed_after = time.monotonic() - t0
+            killed = base.link.proc.poll() is not None  # by close(), before this test's own kill below
+            deadline = t0 + 0.5  # zero within 0.5 s of the hang, as for a hang while running
+            while wheels.commanded() != (0.0, 0.0) and time.monotonic() < deadline:
+                time.sleep(0.005)
+            zero_after = time.monotonic() - t0
         finally:
             try:
                 os.kill(pid, signal.SIGKILL)
             except ProcessLookupError:
                 pass
-        assert time.monotonic() - t0 < 2.0  # linger + 1 s, not the 3 s of before
-        assert base.link.proc.poll() is not None
-        deadline = time.monotonic() + 0.5  # the emulator reads what this process wrote
-        while wheels.commanded() != (0.0, 0.0) and time.monotonic() < deadline:
-            time.sleep(0.01)
-        assert wheels.commanded() == (0.0, 0.0)
+        assert killed and closed_after < 0.45, closed_after  # guard_timeout after its last H, not linger + 1 s
+        assert wheels.commanded() == (0.0, 0.0) and zero_after < 0.5, zero_after
+
+
+def test_a_guard_whose_main_loop_wedges_is_hung_though_its_feedback_flows():
+    """The hang rule itself: feedback (the guard's serial reader thread) sent guard_timeout after
+    the newest alive message of its main loop is a hung guard; a backlog read in order is not."""
+    from drivers.base_guard import _ALIVE, _FEEDBACK, GuardLink
+
+    link = GuardLink.__new__(GuardLink)  # the rule alone: no process behind it
+    link.timeout, link._closed, link._io_error, link.on_speeds = 0.2, False, None, None
+    hung = []
+    link._hung_guard = hung.append
+    t = 1000.0
+    link._alive_t = t
+    # a backlog after the client was starved: old feedback, then a newer H, then newer feedback
+    assert link._message(b"F", _FEEDBACK.pack(0.1, 0.1, 0.02, t + 0.15))
+    assert link._message(b"H", _ALIVE.pack(t + 0.19))
+    assert link._message(b"F", _FEEDBACK.pack(0.1, 0.1, 0.02, t + 0.35)) and not hung
+    # feedback goes on, no H since t + 0.19: the main loop is wedged
+    assert not link._message(b"F", _FEEDBACK.pack(0.1, 0.1, 0.02, t + 0.40))
+    assert hung and hung[0] == pytest.approx(0.21)
 

@@ -76,7 +76,7 @@ class FailsafeConfig:
     geofence_margin: float = key(0.5, "STOP when the pose leaves the arena grown by this margin, m", (lambda v: 0 <= v <= 100, "must be in [0, 100] m"))
     start_mode: Literal["run", "stop"] = key("run", "'run', or 'stop': wait for the operator's restart before moving")
     hold_timeout: float = key(3.0, "a HOLD (the wheels braked to rest and held at zero) that lasts this long (s) becomes a STOP; the wait for a first pose excepted", (seconds(3600), "must be in (0, 3600] s"))
-    hold_decel: float = key(1.5, "HOLD brakes the wheels to rest at this deceleration, m/s^2 on the faster wheel (never gentler than the e-stop's 1.5; the wheels' own limit may be lower)", (lambda v: math.isfinite(v) and 0.5 <= v <= 20.0, "must be in [0.5, 20] m/s^2"))
+    hold_decel: float = key(1.5, "HOLD brakes the wheels to rest at this deceleration, m/s^2 on the faster wheel (never gentler than the e-stop's 1.5; the wheels' own limit may be lower)", (lambda v: math.isfinite(v) and 1.5 <= v <= 20.0, "must be in [1.5, 20] m/s^2"))
     base_timeout: float = key(0.5, "no feedback from the base for this long (s), once it has reported: STOP", (seconds(60), "must be in (0, 60] s"))
     log_error: Literal["hold", "stop", "run"] = key("hold", "when the trial log cannot be written (disk full, I/O error): 'hold', 'stop', or 'run' on unlogged")
     guard: bool = key(True, "qbot run hands the base's serial port to a guard process that stops the wheels when the run's process freezes or dies")

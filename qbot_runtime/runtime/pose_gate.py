@@ -27,11 +27,11 @@ dropped.
 
 Which of two streams is the truth cannot be told from the poses alone: when the rejected
 poses form a track of their own (each plausible from the one before) for longer than
-``mocap_timeout`` + 0.1 s, the gate takes that track (``reanchored`` counts it). By then
-the robot has stopped for ``mocap_timeout`` (latched), so a new anchor never moves it
-without the operator's restart; a bit-flipped frame among good ones never forms such a
-track, and a stream that really moved on (a robot carried away, Motive re-calibrated) is
-not refused for good. Untracked and non-finite poses are not judged here (the failsafe has its own rules
+``mocap_timeout`` + 0.1 s, and the robot is in STOP (the caller says so: with no accepted
+pose for ``mocap_timeout`` it is, latched), the gate takes that track (``reanchored`` counts
+it). A new anchor therefore never moves the robot without the operator's restart; a
+bit-flipped frame among good ones never forms such a track, and a stream that really moved
+on (a robot carried away, Motive re-calibrated) is not refused for good. Untracked and non-finite poses are not judged here (the failsafe has its own rules
 for them). Pure: no clock, no I/O.
 """
 
@@ -70,9 +70,10 @@ class PoseGate:
         self.in_a_row = 0  #: rejections since the last accepted pose
         self.worst_speed = 0.0  #: the largest speed a rejected pose implied, m/s
 
-    def check(self, pose: PoseSample | None) -> PoseSample | None:
+    def check(self, pose: PoseSample | None, stopped: bool = False) -> PoseSample | None:
         """The new pose (a driver returns each once) if it is plausible, or not judged (None,
-        untracked, non-finite); None when it is rejected."""
+        untracked, non-finite); None when it is rejected. ``stopped``: the robot is in STOP
+        (latched), the only state in which a track of refused poses may be taken."""
         if pose is None or not pose.valid:
             return pose
         if not (math.isfinite(pose.x) and math.isfinite(pose.y) and math.isfinite(pose.yaw) and math.isfinite(pose.t)):
@@ -83,7 +84,7 @@ class PoseGate:
             if track is None or not self._plausible(pose, track)[0]:
                 self._track_since = pose.t
             self._track = pose
-            if pose.t - self._track_since >= self.reanchor_after:
+            if stopped and pose.t - self._track_since >= self.reanchor_after:
                 self.reanchored += 1
                 ok = True
         if ok:

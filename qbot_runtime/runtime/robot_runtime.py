@@ -410,7 +410,11 @@ class RobotRuntime:
         pose = inp.pose
         if pose is not None:
             gate = self.pose_gate
-            inp.pose = gate.check(pose)
+            anchors = gate.reanchored
+            inp.pose = gate.check(pose, stopped=self.mode is Mode.STOP)
+            if gate.reanchored != anchors and self.log is not None:
+                self.log.write("/failsafe", inp.t, {"t": inp.t, "event": "pose_reanchored", "device": "mocap",
+                                                    "pose": [pose.x, pose.y, pose.yaw], "count": gate.reanchored})
             n = gate.rejected
             if inp.pose is None and self.log is not None and (n == 1 or n % 100 == 0 or gate.in_a_row == 1):
                 self.log.write("/failsafe", inp.t, {

@@ -130,7 +130,9 @@ class SimMotorBase(MotorBase):
         b_l, b_r = brake_pair(v_l, v_r, decel * dt)
         # the wheel torques whose (F, tau) of (1) take (nu, omega) there in one step: (6)-(7)
         dnu, domega = 0.5 * ((b_l - v_l) + (b_r - v_r)), ((b_r - v_r) - (b_l - v_l)) / m.axle_length
-        body.tau_l, body.tau_r = wheel_torques(m.mass * dnu / dt, m.inertia * domega / dt, m)
+        tl, tr = wheel_torques(m.mass * dnu / dt, m.inertia * domega / dt, m)
+        lim = m.wheel_torque_max  # what the motors can give: a brake no harder than a real base's
+        body.tau_l, body.tau_r = max(-lim, min(lim, tl)), max(-lim, min(lim, tr))
         self.stopped = False
 
     def command(self, tau_left: float, tau_right: float) -> None:
