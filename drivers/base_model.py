@@ -47,8 +47,6 @@ STOP and HOLD (the failsafe's modes) never follow the encoders:
   ``accel`` limit (a brake is not slowed by the acceleration limit either), and the model
   decays (nu, omega) the same way, so a RUN after the HOLD integrates from the speed the
   wheels were told, not from the one before the HOLD. Encoders are not followed meanwhile.
-* :meth:`SpeedBase.hold` (the torques of u = 0 with following off) is kept for callers of the
-  older port; the failsafe brakes.
 
 ``close()`` stops, then writes the base's shutdown bytes synchronously and closes the port.
 Non-finite torques are dropped, counted (``info()["rejected_commands"]``) and stop the
@@ -142,7 +140,7 @@ class WheelSetpointModel:
         self.commands = 0
         self.rejected = 0
         self.stopped = True  #: latched by stop(); a base stands still until commanded
-        self._following = True  # encoder readings may pull (nu, omega); off in STOP and HOLD
+        self._following = True  # encoder readings may pull (nu, omega); off in STOP and HOLD (brake)
 
     def command(self, tau_l: float, tau_r: float, follow: bool = True) -> bool:
         """Integrate one torque command; False (counted, model stopped) if non-finite.
@@ -378,9 +376,9 @@ class SerialWheelLink(WheelLink):
         return b""
 
     @classmethod
+    @abc.abstractmethod
     def zero_bytes(cls) -> bytes:
         """One command of zero wheel speed on the wire (no instance, no handshake needed)."""
-        raise NotImplementedError
 
     @classmethod
     def write_zero(cls, path: str, baud: int, where: str, repeat: int = 3) -> None:
@@ -516,9 +514,9 @@ class SerialWheelLink(WheelLink):
                 self.limiter.reset()  # zero at once, no ramp down, and held
                 v_l, v_r = 0.0, 0.0
             elif braking is not None:  # HOLD: down at the brake's rate, past the accel ramp, then zero held
-                # by the time since the last send (a writer starved for a few periods still brakes at
-                # the rate, up to three periods at once)
-                since = min(max(time.monotonic() - last_write, period), 3.0 * period)
+                # by the time since the last send: a writer late for a few periods still brakes at the
+                # rate (up to three periods at once), one that catches up early does not brake harder
+                since = min(max(time.monotonic() - last_write, 0.0), 3.0 * period)
                 v_l, v_r = self.limiter.brake(braking * since)
             else:
                 v_l, v_r = self.limiter.step(target)
@@ -639,11 +637,6 @@ class SpeedBase(MotorBase):
         once the link has failed.
         """
         self._drive(tau_left, tau_right, self._follow)
-
-    def hold(self, tau_left: float, tau_right: float) -> None:
-        """The torques of u = 0 through the model, with encoder following off (no new
-        acceleration: the robot keeps its speed). The failsafe's HOLD brakes instead."""
-        self._drive(tau_left, tau_right, False)
 
     def brake(self, decel: float) -> None:
         """HOLD: to rest at ``decel`` m/s^2 and zero held, ramped by the link itself (so a

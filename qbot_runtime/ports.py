@@ -113,11 +113,6 @@ class MotorBase(_Port):
     def command(self, tau_left: float, tau_right: float) -> None:
         """Apply wheel torques (N m); finite, already clamped by the caller."""
 
-    def hold(self, tau_left: float, tau_right: float) -> None:
-        """Apply the torques of u = 0 (no new acceleration). A speed base keeps its
-        set-point off the encoders; by default the same as :meth:`command`."""
-        self.command(tau_left, tau_right)
-
     def brake(self, decel: float) -> None:
         """HOLD: bring the wheels to rest at ``decel`` m/s^2 (the faster wheel; both slowed
         by one factor, so the path's curvature is kept) and hold them at zero until the next

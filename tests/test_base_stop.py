@@ -1,4 +1,4 @@
-"""STOP means zero on the wheels, held; HOLD never follows the encoders (issue: the Kobuki
+"""STOP means zero on the wheels, held; HOLD's brake never follows the encoders (issue: the Kobuki
 STOP crept on at the wheels' own speed); the guard process stops the wheels of a client
 that goes silent or dies.
 
@@ -93,29 +93,31 @@ def test_a_command_after_the_stop_drives_again_from_rest(rig):
     assert min(wheels.commanded()) > 0.05  # the latch is released by a command
 
 
-def test_hold_keeps_the_set_point_off_the_encoders():
+def test_hold_brakes_from_the_set_point_not_from_the_encoders():
     """A loaded wheel reaches only half its set-point: following the encoders (RUN) drags
-    the set-point down, HOLD keeps it."""
+    the set-point down, HOLD's brake slows it at its own rate from what the wheels were told."""
     wheels = LaggingWheels(delay=0.02, gain=0.5)
     with KobukiEmulator(wheels.set, wheels.get) as emu:
         base = open_device("base", f"kobuki://{emu.port}?v_max=0.4&accel=5&follow_tau=0.1", robot_model=MODEL)
         try:
             drive_for(base, 1.0, tau=(0.2, 0.2))
-            assert min(wheels.commanded()) > 0.3
-            start, marks = time.monotonic(), {}
-            while time.monotonic() < start + 1.0:
-                base.hold(0.0, 0.0)  # u = 0 on a straight line: zero torque
-                if "early" not in marks and time.monotonic() > start + 0.1:
-                    marks["early"] = wheels.commanded()
+            v0 = min(wheels.commanded())
+            assert v0 > 0.3
+            start = time.monotonic()
+            while time.monotonic() < start + 0.2:
+                base.brake(0.5)  # gentle, so the encoders (at half the set-point) would pull faster
                 time.sleep(0.001)
-            held = wheels.commanded()
-            assert min(held) > 0.3 and held == pytest.approx(marks["early"], abs=0.002)
+            braked, elapsed = wheels.commanded(), time.monotonic() - start
+            # 0.5 m/s^2 for the time braked, from the set-point, within a send period or two (50 Hz);
+            # following the encoders would have taken it towards v0 / 2 in that time (follow_tau 0.1 s)
+            assert max(braked) == pytest.approx(v0 - 0.5 * elapsed, abs=0.03)
+            assert min(braked) > v0 / 2 + 0.05
             end = time.monotonic() + 1.0
             while time.monotonic() < end:
                 base.command(0.0, 0.0)  # RUN with zero torque: the set-point follows the wheels
                 time.sleep(0.001)
             followed = wheels.commanded()
-            assert max(followed) < 0.8 * min(held)
+            assert max(followed) < 0.8 * min(braked)
         finally:
             base.close()
 

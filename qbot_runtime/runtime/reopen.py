@@ -205,9 +205,6 @@ class ReopeningBase(Reopening, MotorBase):
     def command(self, tau_left: float, tau_right: float) -> None:
         self._call("command", None, tau_left, tau_right)
 
-    def hold(self, tau_left: float, tau_right: float) -> None:
-        self._call("hold", None, tau_left, tau_right)
-
     def brake(self, decel: float) -> None:
         self._call("brake", None, decel)
 
