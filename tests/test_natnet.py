@@ -421,8 +421,10 @@ def test_never_tracked_body_is_reported_invalid(server):
 
 def test_frames_stream_at_the_configured_rate(server):
     with open_device("mocap", url_for(server, "qbot1")) as mocap:
-        assert wait_for(lambda: mocap.counters.frames >= 20)
-        assert mocap.counters.poses >= 20 and mocap.counters.missing == 0
+        # the reader thread counts a frame before its pose: wait for both (read at once, the pose
+        # count can be one behind, which failed once on a loaded machine)
+        assert wait_for(lambda: mocap.counters.frames >= 20 and mocap.counters.poses >= 20)
+        assert mocap.counters.missing == 0
         assert server.frames_sent >= mocap.counters.frames > 0
         assert mocap.counters.messages[nn.NAT_FRAMEOFDATA] == mocap.counters.frames
 
